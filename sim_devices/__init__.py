@@ -1,0 +1,1 @@
+"""sim_devices package of nlos-lab."""

@@ -1,0 +1,1 @@
+"""ui package of nlos-lab."""
