@@ -272,11 +272,11 @@ def default_setup(n_positions: int = DEFAULT_POSITIONS, n_pixels: int = DEFAULT_
     if time_start_s is None:
         probe = np.array([[0.0, 0.0, 0.25]])
         lo, _ = setup.path_range(probe)
-        time_start_s = lo / C_M_PER_S - 40 * time_bin_s
+        time_start_s = lo / C_M_PER_S - 44 * time_bin_s
     return setup.with_window(TimeWindow(float(time_start_s), time_bin_s, n_bins))
 
 
-def fit_time_window(setup: Setup, points, margin_bins: int = 40) -> tuple[Setup, bool]:
+def fit_time_window(setup: Setup, points, margin_bins: int = 44) -> tuple[Setup, bool]:
     """Place the time window so that the returns of ``points`` start ``margin_bins`` after bin 0.
 
     Returns the new setup and whether every return fits inside the window (the latest arrival plus

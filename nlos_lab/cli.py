@@ -1,0 +1,122 @@
+"""The ``nlos-lab`` command line (contract in ARCHITECTURE.md).
+
+Every command prints progress on long work to stderr, exits non-zero with a one-line reason on bad
+input, and explains each option with its unit in ``--help``. Commands that need concrete devices
+import them lazily, so the core stays free of drivers and Qt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from nlos_lab.errors import NlosLabError
+
+PROG = "nlos-lab"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line, exit status 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+# --- simulate ----------------------------------------------------------------------------------------------
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser(
+        "simulate", help="render a simulated streak-camera scan of a hidden scene to a scan file",
+        description="Render a hidden scene on the paper's bench (25 cm x 40 cm wall, 672-pixel camera line, "
+                    "512 bins of 2 ps, 15 ps FWHM response), record it with shot noise, dark counts, jitter "
+                    "and power drift, measure the calibration spot, and write an nlos-lab-scan v1 file.")
+    p.add_argument("--scene", help="scene name (see --list) or the path of an .obj/.ply mesh in metres, "
+                                   "world frame (wall z = 0, hidden side z > 0)")
+    p.add_argument("--out", type=Path, help="scan file to write (HDF5); refuses to overwrite")
+    p.add_argument("--positions", type=int, default=60,
+                   help="number of laser positions on the wall (default 60, as in the paper)")
+    p.add_argument("--seed", type=int, default=0, help="random seed for noise, jitter and power drift (default 0)")
+    p.add_argument("--jitter-rms", type=float, default=2.0, metavar="PS",
+                   help="rms timing jitter per acquisition, in picoseconds (default 2)")
+    p.add_argument("--list", action="store_true", help="list the scenes and exit")
+    p.set_defaults(func=_run_simulate)
+
+
+def _run_simulate(args) -> int:
+    from nlos_lab.noise import NoiseModel
+    from nlos_lab.progress import ProgressBar
+    from nlos_lab.scanfile import write_scan
+    from nlos_lab.scenes import describe_scenes, make_scene
+    from nlos_lab.simulate import simulate_scan
+
+    if args.list:
+        for name, doc in describe_scenes():
+            print(f"{name:12s} {doc}")
+        return 0
+    if not args.scene or not args.out:
+        raise NlosLabError("simulate needs --scene NAME and --out FILE (or --list)")
+    if args.positions < 1:
+        raise NlosLabError(f"--positions must be at least 1, got {args.positions}")
+    if args.out.exists():
+        raise NlosLabError(f"{args.out} already exists; refusing to overwrite a scan (remove it or pick --out)")
+    if not args.out.parent.exists():
+        raise NlosLabError(f"the folder of --out ({args.out.parent}) does not exist")
+    if not (args.jitter_rms >= 0):
+        raise NlosLabError(f"--jitter-rms must be >= 0 ps, got {args.jitter_rms}")
+    scene = make_scene(args.scene)
+    print(f"scene {scene.name}: {scene.n_samples} surface samples, {scene.total_area_m2 * 1e4:.1f} cm^2",
+          file=sys.stderr)
+    bar = ProgressBar("rendering", args.positions, unit="positions")
+    scan = simulate_scan(scene, n_positions=args.positions, seed=args.seed,
+                         noise=NoiseModel(jitter_rms_s=args.jitter_rms * 1e-12), progress=bar)
+    path = write_scan(args.out, scan)
+    s = scan.setup
+    print(f"wrote {path} ({s.n_positions} positions x {s.n_pixels} pixels x {s.n_bins} bins, "
+          f"max {int(scan.images.max())} counts, window {s.time_start_s * 1e9:.3f}-"
+          f"{s.window.time_end_s * 1e9:.3f} ns)")
+    return 0
+
+
+# --- wiring ------------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Bench software for non-line-of-sight imaging (Velten et al. 2012).")
+    from nlos_lab import __version__
+
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    _add_simulate(sub)
+    for module in _EXTRA_COMMANDS:
+        module_add = _load(module)
+        if module_add is not None:
+            module_add(sub)
+    return parser
+
+
+_EXTRA_COMMANDS: tuple[str, ...] = ()
+
+
+def _load(module: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module).register
+    except ImportError:
+        return None
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except NlosLabError as err:
+        print(f"{PROG} {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

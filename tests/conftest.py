@@ -1,0 +1,22 @@
+"""Shared test configuration: Qt runs offscreen, hardware tests only on request."""
+
+import os
+
+import pytest
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--hardware", action="store_true", default=False,
+                     help="also run tests against real devices (see docs/devices.md for the environment "
+                          "variables that name them)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--hardware"):
+        return
+    skip = pytest.mark.skip(reason="real-device test: run with --hardware")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
