@@ -32,13 +32,14 @@ class SpotMeasurement:
 
 
 def measure_spot(image, setup: Setup, spot: CalibrationSpot, dark_counts_per_bin: float | None = None,
-                 search_px: int = 12) -> SpotMeasurement:
+                 search_px: int = 12, time_centres_s=None) -> SpotMeasurement:
     """Measure the calibration spot in a (P, T) frame.
 
     Looks within ``search_px`` pixels of the spot's nominal pixel; the dark level is
     ``dark_counts_per_bin`` when known, else the median of that region. The arrival time is the
     centroid over ±5 σ of the time response around the brightest bin, in bin-centre times; for a
     Gaussian response that spans several bins the centroid is unbiased to far below a picosecond.
+    ``time_centres_s`` (T,) gives each bin's centre time when the camera's sweep is not linear.
     """
     img = np.asarray(image, dtype=np.float64)
     if img.shape != (setup.n_pixels, setup.n_bins):
@@ -57,7 +58,10 @@ def measure_spot(image, setup: Setup, spot: CalibrationSpot, dark_counts_per_bin
     noise = math.sqrt(max(dark, 1.0) * window.size)
     if not total > 5 * noise:
         return SpotMeasurement(math.nan, 0.0, math.nan, False)
-    t_centres = setup.time_start_s + (np.arange(k0, k1) + 0.5) * setup.time_bin_s
+    if time_centres_s is None:
+        t_centres = setup.time_start_s + (np.arange(k0, k1) + 0.5) * setup.time_bin_s
+    else:
+        t_centres = np.asarray(time_centres_s, dtype=np.float64)[k0:k1]
     time_s = float((window.sum(axis=0) * t_centres).sum() / total)
     pixel = float((window.sum(axis=1) * np.arange(p0, p1)).sum() / total)
     return SpotMeasurement(time_s, total, pixel, True)

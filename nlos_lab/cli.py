@@ -86,23 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_simulate(sub)
-    for module in _EXTRA_COMMANDS:
-        module_add = _load(module)
-        if module_add is not None:
-            module_add(sub)
+    from nlos_lab import cli_scan
+
+    cli_scan.register(sub)
     return parser
-
-
-_EXTRA_COMMANDS: tuple[str, ...] = ()
-
-
-def _load(module: str):
-    import importlib
-
-    try:
-        return importlib.import_module(module).register
-    except ImportError:
-        return None
 
 
 def main(argv=None) -> int:

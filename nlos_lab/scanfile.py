@@ -135,6 +135,28 @@ class ScanWriter:
             h5.swmr_mode = True
         return cls(h5, path)
 
+    @classmethod
+    def open_existing(cls, path, *, swmr: bool = True) -> ScanWriter:
+        """Re-open a (partial) scan file to write its missing positions (``nlos-lab scan --resume``)."""
+        path = Path(path)
+        h5 = open_scan_file(path)     # validates format and version
+        h5.close()
+        try:
+            h5 = h5py.File(path, "r+", libver="latest")
+        except OSError as err:
+            raise ScanFileError(f"cannot open {path} for writing: {err}") from err
+        if swmr:
+            h5.swmr_mode = True
+        return cls(h5, path)
+
+    @property
+    def acquired(self) -> np.ndarray:
+        return np.asarray(self._h5["streak/acquired"][()], dtype=bool)
+
+    @property
+    def protocol(self) -> str:
+        return _str_attr(self._h5.attrs.get("protocol", ""))
+
     def write_position(self, i: int, image: np.ndarray, *, jitter_s: float = 0.0, power: float = 1.0) -> None:
         """Store position ``i`` (raw counts, (P, T)), mark it acquired and flush to disk."""
         ds = self._h5["streak/images"]

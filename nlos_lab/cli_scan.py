@@ -1,0 +1,98 @@
+"""``nlos-lab scan``: run a protocol on the simulated rig (or resume a partial scan file)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from nlos_lab.errors import NlosLabError
+
+EXIT_PAUSED = 3
+EXIT_ABORTED = 4
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "scan", help="run a scan protocol and write a crash-safe scan file",
+        description="Run a scan protocol (protocols/*.toml or a shipped name such as paper-60, preview, "
+                    "letters-depth): calibration spot checked after every position, each accepted position "
+                    "flushed to the HDF5 file before the next move. A killed or paused scan leaves a valid "
+                    "partial file; --resume finishes it with the protocol stored in it.")
+    p.add_argument("--protocol", help="protocol file or shipped protocol name")
+    p.add_argument("--resume", type=Path, metavar="SCAN", help="finish the missing positions of this scan file")
+    p.add_argument("--sim", action="store_true",
+                   help="run on the simulated rig (simulated GD-2 on a pseudo-terminal, simulated SC-1 on a pyusb "
+                        "backend, driven by the real drivers); the scene is the protocol's [simulation] scene")
+    p.add_argument("--out", type=Path, help="scan file to write (default: the protocol's [output] path)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the simulated rig's noise, jitter and power drift (default 0; on --resume the "
+                        "seed stored in the file)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from nlos_lab.progress import ProgressBar
+    from nlos_lab.protocols import load_protocol, parse_protocol
+    from nlos_lab.scanfile import open_scan_file
+    from nlos_lab.sequencer import ScanRunner
+
+    if bool(args.protocol) == bool(args.resume):
+        raise NlosLabError("give either --protocol FILE (new scan) or --resume SCAN (finish a partial scan)")
+    if not args.sim:
+        raise NlosLabError("only the simulated rig is wired into the command line so far: add --sim "
+                           "(real devices: see `nlos-lab devices probe` and the scripting API in docs/protocols.md)")
+    seed = args.seed
+    if args.resume:
+        out = args.resume
+        with open_scan_file(out) as h5:
+            text = h5.attrs.get("protocol", "")
+            stored_seed = h5.attrs.get("simulation_seed")
+        protocol = parse_protocol(text.decode() if isinstance(text, bytes) else str(text), origin=str(out))
+        if seed is None and stored_seed is not None:
+            seed = int(stored_seed)
+        given = None
+    else:
+        protocol = load_protocol(args.protocol)
+        out = args.out or Path(protocol.output)
+        if out.exists():
+            raise NlosLabError(f"{out} already exists; refusing to overwrite a scan (use --resume {out} to finish it)")
+        if not out.parent.exists():
+            raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
+        given = protocol
+    seed = 0 if seed is None else seed
+    from sim_devices.bench import open_sim_bench
+
+    bar = ProgressBar("scanning", protocol.n_positions, unit="positions")
+    done = [0]
+
+    def on_event(ev):
+        if ev.kind == "accepted":
+            done[0] += 1
+            bar(done[0] + already, protocol.n_positions)
+        elif ev.kind in ("rejected", "retake", "fault", "reconnected", "paused", "reference", "failed"):
+            print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
+
+    with open_sim_bench(protocol.scene or "patch", seed=seed) as bench:
+        runner = ScanRunner(given, bench, out, resume=bool(args.resume), on_event=on_event)
+        already = 0
+        if args.resume:
+            with open_scan_file(out) as h5:
+                already = int(h5["streak/acquired"][()].sum())
+        outcome = runner.run()
+        if not args.resume and outcome.state != "failed":
+            import h5py
+
+            with h5py.File(out, "r+") as h5:
+                h5.attrs["simulation_seed"] = seed
+    summary = f"{outcome.acquired}/{outcome.positions} positions in {out}"
+    if outcome.state == "done":
+        print(f"scan complete: {summary}")
+        return 0
+    if outcome.state == "paused":
+        print(f"scan paused ({outcome.reason}): {summary}; finish it with: nlos-lab scan --resume {out} --sim",
+              file=sys.stderr)
+        return EXIT_PAUSED
+    if outcome.state == "aborted":
+        print(f"scan aborted: {summary}", file=sys.stderr)
+        return EXIT_ABORTED
+    raise NlosLabError(f"scan failed ({outcome.reason}); {summary} are safe in the file")
