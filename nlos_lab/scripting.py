@@ -1,0 +1,64 @@
+"""The scripting API: open a bench (simulated or real), run a protocol, get the scan and its events.
+
+    from nlos_lab.scripting import open_bench, run_protocol
+
+    with open_bench(sim=True, scene="letters-iti", seed=1) as bench:
+        result = run_protocol("preview", bench, out="preview.h5", on_event=print)
+    print(result.outcome.state, result.scan.acquired.sum())
+
+Concrete devices are imported only when a bench is opened, so the core stays free of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from nlos_lab.errors import InvalidParameterError
+from nlos_lab.geometry import Setup
+from nlos_lab.protocols import Protocol, load_protocol
+from nlos_lab.scan import CalibrationSpot, Scan
+from nlos_lab.scanfile import read_scan
+from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner
+
+
+@dataclass
+class ScanResult:
+    outcome: ScanOutcome
+    scan: Scan
+    events: list[ScanEvent]
+
+
+def open_bench(*, sim: bool = False, scene: str = "patch", seed: int = 0, transport: str = "pty",
+               galvo: str | None = None, camera: str | None = None, geometry: Setup | None = None,
+               time_origin_s: float | None = None, calibration_spot: CalibrationSpot | None = None,
+               dark_counts_per_bin: float | None = None) -> Bench:
+    """A bench to run protocols on.
+
+    ``sim=True``: the simulated rig (``scene``, ``seed``, galvo over ``transport`` "pty" or "tcp").
+    Otherwise real devices: ``galvo`` a pyserial port or URL, ``camera`` "VID:PID[:SERIAL]", and the
+    bench's measured ``geometry`` (origins, wall pixels), ``time_origin_s`` and ``calibration_spot``.
+    """
+    if sim:
+        from sim_devices.bench import open_sim_bench
+
+        return open_sim_bench(scene, seed=seed, transport=transport)
+    missing = [n for n, v in (("galvo", galvo), ("camera", camera), ("geometry", geometry),
+                              ("time_origin_s", time_origin_s), ("calibration_spot", calibration_spot)) if v is None]
+    if missing:
+        raise InvalidParameterError(f"a real bench needs {', '.join(missing)} (or pass sim=True)")
+    from drivers.gd2 import GD2Galvo
+    from drivers.sc1 import SC1Camera
+
+    return Bench(GD2Galvo(galvo), SC1Camera.from_address(camera), geometry, float(time_origin_s),
+                 calibration_spot, dark_counts_per_bin)
+
+
+def run_protocol(protocol: Protocol | str | Path, bench: Bench, out, *, on_event=None,
+                 resume: bool = False) -> ScanResult:
+    """Run (or, with ``resume``, finish) a protocol into the scan file ``out`` and read it back."""
+    proto = None if resume and protocol is None else (
+        protocol if isinstance(protocol, Protocol) else load_protocol(protocol))
+    runner = ScanRunner(proto, bench, out, resume=resume, on_event=on_event)
+    outcome = runner.run()
+    return ScanResult(outcome, read_scan(out), runner.events)
