@@ -1,0 +1,353 @@
+"""Driver for the GD-2 two-axis galvo DAC over a serial line (pyserial).
+
+Layers: :class:`GD2Galvo` (the :class:`~nlos_lab.devices.GalvoScanner` hooks) -> command/reply
+transactions with retries (this module) -> framing and checksums (:mod:`drivers.gd2_protocol`) -> the
+transport, any pyserial port name or URL opened with :func:`serial.serial_for_url` (``/dev/ttyUSB0``,
+``/dev/pts/N``, ``socket://127.0.0.1:PORT``, ``loop://``).
+
+Behaviour on the wire (see docs/devices_gd2.md):
+* open: wait up to 2.5 s for the ``GD2 READY`` banner (the board resets when the port opens); with none,
+  send ``*IDN?`` once, and a valid reply means the board was already running; then ``*IDN?``.
+* one command in flight, under a lock; unsolicited ``FAULT <flags>`` lines are recorded (reported by
+  ``status()``), never taken as replies; replies of the wrong form are skipped as stale.
+* a reply that is damaged (checksum, framing) or missing (``reply_timeout_s``), or an ``ERR 1``/``ERR 8``,
+  makes the driver resend the command (every GD-2 command is idempotent) up to ``retries`` times; then
+  DeviceProtocolError / DeviceTimeoutError / the ERR's own error, naming the command.
+* pyserial errors become DeviceDisconnectedError (chained); the port is closed and the next call
+  reopens it (through :meth:`GalvoScanner._ensure_link`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+
+import serial
+
+from drivers import gd2_protocol as proto
+from nlos_lab.devices import GalvoResetError, GalvoScanner, Identity
+from nlos_lab.errors import (
+    DeviceDisconnectedError,
+    DeviceNotFoundError,
+    DeviceProtocolError,
+    DeviceTimeoutError,
+    InvalidParameterError,
+)
+from nlos_lab.galvo_optics import GalvoOptics
+
+READ_POLL_S = 0.02
+"""pyserial read timeout while waiting for bytes (the driver keeps its own deadlines)."""
+REOPEN_GAP_S = 0.1
+"""A port closed by this driver stays closed at least this long before it is opened again, so that the
+board (and a simulated board on a pty, which sees opens only as the end of a hang-up) resets cleanly."""
+
+
+class GD2Galvo(GalvoScanner):
+    """A GD-2 board on ``port`` (a pyserial port name or URL).
+
+    Args:
+        port: e.g. ``/dev/ttyUSB0``, ``/dev/pts/3``, ``socket://127.0.0.1:5555``.
+        optics: the scanner model for :meth:`point_at`; default: the nominal model with the board's VPD.
+        reply_timeout_s: how long to wait for each reply (the board answers a MOVE within 50 ms).
+        retries: resends after a damaged or missing reply (so at most ``retries + 1`` attempts).
+        banner_timeout_s: how long to wait for the banner after opening (the manual: 2.5 s).
+        quiet_s: silence waited for before a resend, so late bytes of the failed attempt are discarded.
+    """
+
+    def __init__(self, port: str, *, optics: GalvoOptics | None = None, reply_timeout_s: float = 0.5,
+                 retries: int = 3, banner_timeout_s: float = proto.BANNER_GIVE_UP_S, quiet_s: float = 0.02):
+        super().__init__(optics=optics)
+        if not isinstance(port, str) or not port:
+            raise InvalidParameterError(f"port must be a port name or pyserial URL, got {port!r}")
+        for name, value in (("reply_timeout_s", reply_timeout_s), ("banner_timeout_s", banner_timeout_s)):
+            if not (isinstance(value, int | float) and 0 < value <= 60):
+                raise InvalidParameterError(f"{name} must be in (0, 60] s, got {value!r}")
+        if not (isinstance(quiet_s, int | float) and 0 <= quiet_s <= 1):
+            raise InvalidParameterError(f"quiet_s must be in [0, 1] s, got {quiet_s!r}")
+        if isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= 10:
+            raise InvalidParameterError(f"retries must be an integer in [0, 10], got {retries!r}")
+        self.port = port
+        self.reply_timeout_s = float(reply_timeout_s)
+        self.banner_timeout_s = float(banner_timeout_s)
+        self.quiet_s = float(quiet_s)
+        self.retries = retries
+        self._ser: serial.SerialBase | None = None
+        self._closed_at = -REOPEN_GAP_S
+        self._rx = bytearray()
+        self._io_lock = threading.Lock()
+        self._fault_events: list[int] = []
+        self.fault_log: list[tuple[float, int]] = []
+        """Every ``FAULT`` line received: (time.monotonic() at arrival, flags)."""
+        self.discarded_lines: list[bytes] = []
+        """Lines that were neither the awaited reply nor a FAULT (stale, damaged, noise), newest last."""
+        self.banner_seen = False
+        """Whether the last open saw the banner (False: the board answered ``*IDN?`` instead)."""
+
+    # transport -------------------------------------------------------------------------------------
+    def _open_port(self) -> None:
+        gap = self._closed_at + REOPEN_GAP_S - time.monotonic()
+        if gap > 0:
+            time.sleep(gap)
+        try:
+            self._ser = serial.serial_for_url(
+                self.port, baudrate=proto.BAUDRATE, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+                stopbits=serial.STOPBITS_ONE, xonxoff=False, rtscts=False, dsrdtr=False,
+                timeout=READ_POLL_S, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as err:
+            raise DeviceNotFoundError(f"cannot open the GD-2 port {self.port!r}: {err}") from err
+        self._rx.clear()
+
+    def _close_port(self) -> None:
+        ser, self._ser = self._ser, None
+        self._rx.clear()
+        if ser is not None:
+            self._closed_at = time.monotonic()
+            sock = getattr(ser, "_socket", None)
+            if sock is not None:
+                # socket:// -- pyserial's close() leaks the socket when shutdown() fails (the peer is
+                # already gone) and then sleeps 0.3 s; close it here instead (REOPEN_GAP_S gives the gap).
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)
+                sock.close()
+                ser._socket = None
+                ser.is_open = False
+                return
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass  # the port is already gone; nothing more to release
+
+    def _lost(self, err: Exception, command: str | None):
+        self._close_port()
+        what = f" during {command!r}" if command else ""
+        raise DeviceDisconnectedError(f"GD-2 on {self.port!r} disconnected{what}: {err}") from err
+
+    def _port(self, command: str | None) -> serial.SerialBase:
+        if self._ser is None:
+            raise DeviceDisconnectedError(f"GD-2 on {self.port!r} is disconnected (port closed)")
+        return self._ser
+
+    def _write(self, data: bytes, command: str) -> None:
+        ser = self._port(command)
+        try:
+            ser.write(data)
+            ser.flush()
+        except (serial.SerialException, OSError) as err:
+            self._lost(err, command)
+
+    def _fill(self, command: str | None, wait: bool) -> int:
+        """Move available bytes into the receive buffer; with ``wait``, block up to READ_POLL_S."""
+        ser = self._port(command)
+        try:
+            waiting = ser.in_waiting
+            if waiting or wait:
+                chunk = ser.read(max(1, waiting))
+                self._rx += chunk
+                return len(chunk)
+        except (serial.SerialException, OSError) as err:
+            self._lost(err, command)
+        return 0
+
+    def _read_line(self, deadline: float, command: str | None) -> bytes | None:
+        """The next complete line (without ``\\n``), or None at the deadline."""
+        while True:
+            nl = self._rx.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._rx[:nl])
+                del self._rx[:nl + 1]
+                return line
+            if len(self._rx) > 4 * proto.MAX_LINE_BYTES:  # runaway garbage: hand it back as one bad line
+                line = bytes(self._rx)
+                self._rx.clear()
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            self._fill(command, wait=True)
+
+    # line classification -----------------------------------------------------------------------------
+    @staticmethod
+    def _is_banner(line: bytes) -> bool:
+        bare = line.rstrip(b"\r")
+        if bare == proto.BANNER.encode():
+            return True
+        try:
+            return proto.unframe(bare) == proto.BANNER
+        except proto.FrameError:
+            return False
+
+    def _record_fault(self, flags: int) -> None:
+        self._fault_events.append(flags)
+        self.fault_log.append((time.monotonic(), flags))
+
+    def _discard(self, line: bytes) -> None:
+        self.discarded_lines.append(line)
+        del self.discarded_lines[:-100]
+
+    def _drain(self, quiet_s: float, command: str) -> None:
+        """Throw away stale input before sending (recording FAULT lines); wait for ``quiet_s`` of silence."""
+        end = time.monotonic() + quiet_s
+        while True:
+            if self._fill(command, wait=False):
+                end = time.monotonic() + quiet_s
+                continue
+            if time.monotonic() >= end:
+                break
+            time.sleep(0.002)
+        *lines, rest = bytes(self._rx).split(b"\n")
+        self._rx.clear()
+        reset = False
+        for line in lines:
+            if self._is_banner(line):
+                reset = True
+                continue
+            try:
+                flags = proto.parse_fault(proto.unframe(line))
+            except proto.FrameError:
+                flags = None
+            if flags is None:
+                self._discard(line)
+            else:
+                self._record_fault(flags)
+        if rest:
+            self._discard(rest)
+        if reset:
+            raise GalvoResetError(f"GD-2 on {self.port!r} reset itself (banner received before {command!r}); "
+                                  "it is now disarmed with full-range limits")
+
+    # transactions ----------------------------------------------------------------------------------
+    def _await_reply(self, command: str, parse):
+        deadline = time.monotonic() + self.reply_timeout_s
+        while True:
+            line = self._read_line(deadline, command)
+            if line is None:
+                return "timeout", None
+            if self._is_banner(line):
+                raise GalvoResetError(f"GD-2 on {self.port!r} reset itself while {command!r} waited for its "
+                                      "reply; it is now disarmed with full-range limits")
+            try:
+                body = proto.unframe(line)
+            except proto.FrameError as err:
+                self._discard(line)
+                return "damaged", err
+            flags = proto.parse_fault(body)
+            if flags is not None:
+                self._record_fault(flags)
+                continue
+            err_reply = proto.parse_err(body)
+            if err_reply is not None:
+                return "err", err_reply
+            value = parse(body)
+            if value is None:
+                self._discard(line)  # a reply of the wrong form: stale, keep waiting for ours
+                continue
+            return "ok", value
+
+    def _transact(self, command: str, parse):
+        """Send ``command`` and return its parsed reply, resending on damaged or missing replies."""
+        with self._io_lock:
+            payload = proto.frame(command)
+            failure: tuple = ("timeout", None)
+            attempts = self.retries + 1
+            for attempt in range(attempts):
+                self._drain(0.0 if attempt == 0 else self.quiet_s, command)
+                self._write(payload, command)
+                kind, value = self._await_reply(command, parse)
+                if kind == "ok":
+                    return value
+                if kind == "err":
+                    code, word = value
+                    if code not in proto.RETRYABLE_ERRORS:
+                        raise proto.error_for(command, code, word)
+                failure = (kind, value)
+            kind, value = failure
+            if kind == "timeout":
+                raise DeviceTimeoutError(f"GD-2 on {self.port!r}: no reply to {command!r} after {attempts} "
+                                         f"attempts of {self.reply_timeout_s} s")
+            if kind == "damaged":
+                raise DeviceProtocolError(f"GD-2 on {self.port!r}: damaged reply to {command!r} on all "
+                                          f"{attempts} attempts; last: {value}") from value
+            code, word = value
+            raise proto.error_for(command, code, word)
+
+    def _handshake(self) -> Identity:
+        """Banner handling as the manual says, then the identity."""
+        deadline = time.monotonic() + self.banner_timeout_s
+        self.banner_seen = False
+        while not self.banner_seen:
+            line = self._read_line(deadline, None)
+            if line is None:
+                break
+            if self._is_banner(line):
+                self.banner_seen = True
+                continue
+            try:
+                flags = proto.parse_fault(proto.unframe(line))
+            except proto.FrameError:
+                flags = None
+            if flags is None:
+                self._discard(line)
+            else:
+                self._record_fault(flags)
+        if not self.banner_seen:
+            payload = proto.frame("*IDN?")  # sent once: a valid reply means the board was already running
+            self._drain(0.0, "*IDN?")
+            self._write(payload, "*IDN?")
+            kind, value = self._await_reply("*IDN?", proto.parse_idn)
+            if kind != "ok":
+                raise DeviceNotFoundError(
+                    f"no GD-2 answered on {self.port!r}: no {proto.BANNER!r} banner within "
+                    f"{self.banner_timeout_s} s and no valid reply to '*IDN?' ({kind})")
+            serial_no, firmware = value
+        else:
+            serial_no, firmware = self._transact("*IDN?", proto.parse_idn)
+        return Identity(model="GD2", serial=serial_no, firmware=firmware)
+
+    # hooks -----------------------------------------------------------------------------------------
+    def _do_open(self) -> Identity:
+        self._open_port()
+        try:
+            return self._handshake()
+        except BaseException:
+            self._close_port()
+            raise
+
+    def _do_close(self) -> None:
+        self._close_port()
+
+    def _do_reconnect(self) -> Identity:
+        self._close_port()
+        try:
+            return self._do_open()
+        except DeviceNotFoundError as err:
+            raise DeviceDisconnectedError(f"GD-2 on {self.port!r} is still gone: {err}") from err
+
+    def _do_arm(self) -> None:
+        self._transact("ARM", proto.parse_ok)
+
+    def _do_disarm(self) -> None:
+        self._transact("DISARM", proto.parse_ok)
+
+    def _do_reset(self) -> None:
+        self._transact("RST", proto.parse_ok)
+
+    def _do_move(self, x_code: int, y_code: int) -> float:
+        return self._transact(f"MOVE {x_code} {y_code}", proto.parse_move)
+
+    def _do_position(self) -> tuple[int, int]:
+        return self._transact("POS?", proto.parse_pos)
+
+    def _do_status(self) -> tuple[int, tuple[int, ...]]:
+        flags = self._transact("STAT?", proto.parse_stat)
+        events, self._fault_events = tuple(self._fault_events), []
+        return flags, events
+
+    def _do_set_limits(self, min_code: int, max_code: int) -> None:
+        self._transact(f"LIM {min_code} {max_code}", proto.parse_ok)
+
+    def _do_get_limits(self) -> tuple[int, int]:
+        return self._transact("LIM?", proto.parse_lim)
+
+    def _do_get_vpd(self) -> float:
+        return self._transact("VPD?", proto.parse_vpd)
