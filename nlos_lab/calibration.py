@@ -32,10 +32,11 @@ class SpotMeasurement:
 
 
 def measure_spot(image, setup: Setup, spot: CalibrationSpot, dark_counts_per_bin: float | None = None,
-                 search_px: int = 12, time_centres_s=None) -> SpotMeasurement:
+                 search_px: int = 12, time_centres_s=None, search_s: float = 40e-12) -> SpotMeasurement:
     """Measure the calibration spot in a (P, T) frame.
 
-    Looks within ``search_px`` pixels of the spot's nominal pixel; the dark level is
+    Looks within ``search_px`` pixels of the spot's nominal pixel and ``search_s`` of its nominal time
+    (so the hidden scene's light, which may be brighter per bin, is never taken for it); the dark level is
     ``dark_counts_per_bin`` when known, else the median of that region. The arrival time is the
     centroid over ±5 σ of the time response around the brightest bin, in bin-centre times; for a
     Gaussian response that spans several bins the centroid is unbiased to far below a picosecond.
@@ -50,7 +51,12 @@ def measure_spot(image, setup: Setup, spot: CalibrationSpot, dark_counts_per_bin
     dark = float(np.median(region)) if dark_counts_per_bin is None else float(dark_counts_per_bin)
     signal = region - dark
     profile_t = signal.sum(axis=0)
-    k_peak = int(np.argmax(profile_t))
+    centres = (setup.window.bin_centres_s() if time_centres_s is None
+               else np.asarray(time_centres_s, dtype=np.float64))
+    near = np.abs(centres - spot.time_s) <= search_s
+    if not near.any():
+        return SpotMeasurement(math.nan, 0.0, math.nan, False)
+    k_peak = int(np.flatnonzero(near)[np.argmax(profile_t[near])])
     half = int(math.ceil(5 * setup.sigma_s / setup.time_bin_s))
     k0, k1 = max(0, k_peak - half), min(setup.n_bins, k_peak + half + 1)
     window = signal[:, k0:k1]
@@ -58,10 +64,7 @@ def measure_spot(image, setup: Setup, spot: CalibrationSpot, dark_counts_per_bin
     noise = math.sqrt(max(dark, 1.0) * window.size)
     if not total > 5 * noise:
         return SpotMeasurement(math.nan, 0.0, math.nan, False)
-    if time_centres_s is None:
-        t_centres = setup.time_start_s + (np.arange(k0, k1) + 0.5) * setup.time_bin_s
-    else:
-        t_centres = np.asarray(time_centres_s, dtype=np.float64)[k0:k1]
+    t_centres = centres[k0:k1]
     time_s = float((window.sum(axis=0) * t_centres).sum() / total)
     pixel = float((window.sum(axis=1) * np.arange(p0, p1)).sum() / total)
     return SpotMeasurement(time_s, total, pixel, True)

@@ -86,9 +86,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_simulate(sub)
-    from nlos_lab import cli_scan
+    from nlos_lab import cli_demo, cli_devices, cli_scan
+    from nlos_lab.reconstruct import cli as cli_reconstruct
 
+    rec = sub.add_parser("reconstruct", help="reconstruct a scan file: backprojection, filter, confidence, surfaces",
+                         description="Reconstruct the hidden scene of a scan file (coarse pass to find it, fine "
+                                     "pass over its box) and write an nlos-lab-reconstruction v1 file and a PLY "
+                                     "point cloud beside it.")
+    cli_reconstruct.add_arguments(rec)
+    rec.set_defaults(func=cli_reconstruct.run)
     cli_scan.register(sub)
+    cli_demo.register(sub)
+    cli_devices.register(sub)
     return parser
 
 

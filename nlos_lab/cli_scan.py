@@ -27,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the simulated rig's noise, jitter and power drift (default 0; on --resume the "
                         "seed stored in the file)")
+    p.add_argument("--realistic-timing", action="store_true",
+                   help="simulated rig only: take the devices' real time (galvo settle, exposure x frames summed, "
+                        "~40 ms readout) instead of answering at once")
     p.set_defaults(func=run)
 
 
@@ -72,18 +75,14 @@ def run(args) -> int:
         elif ev.kind in ("rejected", "retake", "fault", "reconnected", "paused", "reference", "failed"):
             print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
-    with open_sim_bench(protocol.scene or "patch", seed=seed) as bench:
-        runner = ScanRunner(given, bench, out, resume=bool(args.resume), on_event=on_event)
+    with open_sim_bench(protocol.scene or "patch", seed=seed, realistic_timing=args.realistic_timing) as bench:
+        runner = ScanRunner(given, bench, out, resume=bool(args.resume), on_event=on_event,
+                            file_attrs={"simulation_seed": seed})
         already = 0
         if args.resume:
             with open_scan_file(out) as h5:
                 already = int(h5["streak/acquired"][()].sum())
         outcome = runner.run()
-        if not args.resume and outcome.state != "failed":
-            import h5py
-
-            with h5py.File(out, "r+") as h5:
-                h5.attrs["simulation_seed"] = seed
     summary = f"{outcome.acquired}/{outcome.positions} positions in {out}"
     if outcome.state == "done":
         print(f"scan complete: {summary}")

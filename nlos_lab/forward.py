@@ -26,6 +26,7 @@ passes closer to a capsule's axis than its radius.
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numba as nb
@@ -193,21 +194,42 @@ def render_expected(setup: Setup, scene: Scene, *, time_offsets_s=None, laser_sp
     if not (gain >= 0 and math.isfinite(gain)):
         raise InvalidParameterError(f"gain must be a finite non-negative number, got {gain}")
     r1 = np.linalg.norm(spots - setup.laser_origin, axis=1)
-    r4 = setup.r4()
     kernel, reach = response_kernel(setup.time_bin_s, setup.sigma_s)
     out = np.zeros((n_pos, setup.n_pixels, setup.n_bins), dtype=np.float64)
     weight_all = scene.albedo * scene.areas * (gain / math.pi**3)
-    for start in range(0, scene.n_samples, chunk_samples):
+    camera_side = _camera_side(setup, scene, chunk_samples)
+    for (start, path_b, gain_b) in camera_side:
         sl = slice(start, start + chunk_samples)
         pts, nrm = scene.points[sl], scene.normals[sl]
-        vis_a = vis_b = None
+        vis_a = None
         if scene.needs_occlusion and len(scene.capsules):
             vis_a = _visibility(spots, pts, scene.part[sl], scene.capsules)
-            vis_b = _visibility(setup.wall_pixels, pts, scene.part[sl], scene.capsules)
         path_a, gain_a = _side_terms(spots, r1, pts, nrm, setup.wall_normal, weight_all[sl], vis_a)
-        path_b, gain_b = _side_terms(setup.wall_pixels, r4, pts, nrm, setup.wall_normal,
-                                     np.ones(len(pts)), vis_b)
-        _render(np.ascontiguousarray(path_a), np.ascontiguousarray(gain_a), np.ascontiguousarray(path_b),
-                np.ascontiguousarray(gain_b), offsets, setup.time_start_s, setup.time_bin_s,
-                setup.n_bins, kernel, reach, SUBSAMPLES, out)
+        _render(np.ascontiguousarray(path_a), np.ascontiguousarray(gain_a), path_b, gain_b, offsets,
+                setup.time_start_s, setup.time_bin_s, setup.n_bins, kernel, reach, SUBSAMPLES, out)
     return out.astype(np.float32)
+
+
+def _camera_side(setup: Setup, scene: Scene, chunk_samples: int) -> list:
+    """Camera-side path and gain terms (and shadowing) per chunk of samples, cached on the scene.
+
+    They depend on the wall pixels, the camera origin and the scene only, not on the laser spots or the
+    time window, so a rig rendering one spot at a time computes them once.
+    """
+    key = (hashlib.blake2b(setup.wall_pixels.tobytes() + setup.camera_origin.tobytes()
+                           + setup.wall_normal.tobytes(), digest_size=16).digest(), int(chunk_samples))
+    cache = scene.__dict__.setdefault("_camera_side_cache", {})
+    if key not in cache:
+        r4 = setup.r4()
+        chunks = []
+        for start in range(0, scene.n_samples, chunk_samples):
+            sl = slice(start, start + chunk_samples)
+            pts, nrm = scene.points[sl], scene.normals[sl]
+            vis_b = None
+            if scene.needs_occlusion and len(scene.capsules):
+                vis_b = _visibility(setup.wall_pixels, pts, scene.part[sl], scene.capsules)
+            path_b, gain_b = _side_terms(setup.wall_pixels, r4, pts, nrm, setup.wall_normal, np.ones(len(pts)), vis_b)
+            chunks.append((start, np.ascontiguousarray(path_b), np.ascontiguousarray(gain_b)))
+        cache.clear()                      # one bench per scene at a time: keep memory bounded
+        cache[key] = chunks
+    return cache[key]

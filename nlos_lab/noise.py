@@ -37,7 +37,7 @@ class NoiseModel:
     power_rms: float = 0.03
     dark_counts_per_bin: float = 0.5
     shot_noise: bool = True
-    calibration_counts: float = 40_000.0
+    calibration_counts: float = 200_000.0
 
     def __post_init__(self):
         for name in ("jitter_rms_s", "power_rms", "dark_counts_per_bin", "calibration_counts"):

@@ -67,22 +67,25 @@ class ScanWriter:
     ...     w.write_position(i, image, jitter_s=..., power=...)
     """
 
-    def __init__(self, h5: h5py.File, path: Path):
+    def __init__(self, h5: h5py.File, path: Path, lock=None):
         self._h5 = h5
         self.path = path
+        self._lock = lock
 
     @classmethod
     def create(cls, path, setup: Setup, *, protocol: str = "", created: str = "", software_version: str = "",
                dtype=np.uint16, calibration_spot: CalibrationSpot | None = None,
                background: np.ndarray | None = None, flat_field: np.ndarray | None = None,
                time_axis_s: np.ndarray | None = None, ground_truth: GroundTruth | None = None,
-               swmr: bool = True, overwrite: bool = False) -> ScanWriter:
+               swmr: bool = True, overwrite: bool = False, attrs: dict | None = None) -> ScanWriter:
         path = Path(path)
         if path.exists() and not overwrite:
             raise ScanFileError(f"{path} already exists; refusing to overwrite a scan (remove it or pick --out)")
+        lock = _writer_lock(path)
         try:
             h5 = h5py.File(path, "w", libver="latest")
         except OSError as err:
+            _release(lock, path)
             raise ScanFileError(f"cannot create scan file {path}: {err}") from err
         n, p, t = setup.n_positions, setup.n_pixels, setup.n_bins
         h5.attrs["format"] = FORMAT
@@ -90,6 +93,8 @@ class ScanWriter:
         h5.attrs["created"] = created
         h5.attrs["software_version"] = software_version
         h5.attrs["protocol"] = protocol
+        for key, value in (attrs or {}).items():     # extra root attributes, before SWMR freezes them
+            h5.attrs[key] = value
         geo = h5.create_group("geometry")
         for name, value in (("laser_origin", setup.laser_origin), ("camera_origin", setup.camera_origin),
                             ("wall_pixels", setup.wall_pixels), ("laser_spots", setup.laser_spots),
@@ -133,21 +138,33 @@ class ScanWriter:
         h5.flush()
         if swmr:
             h5.swmr_mode = True
-        return cls(h5, path)
+        return cls(h5, path, lock)
 
     @classmethod
     def open_existing(cls, path, *, swmr: bool = True) -> ScanWriter:
-        """Re-open a (partial) scan file to write its missing positions (``nlos-lab scan --resume``)."""
+        """Re-open a (partial) scan file to write its missing positions (``nlos-lab scan --resume``).
+
+        A file whose writer was killed still carries HDF5's "open for write" mark, which forbids writing
+        it again; such a file is copied, whole, into a fresh file beside it, which then atomically
+        replaces it (the original stays untouched until the copy is complete and synced).
+        """
         path = Path(path)
-        h5 = open_scan_file(path)     # validates format and version
-        h5.close()
+        lock = _writer_lock(path)
         try:
-            h5 = h5py.File(path, "r+", libver="latest")
-        except OSError as err:
-            raise ScanFileError(f"cannot open {path} for writing: {err}") from err
-        if swmr:
-            h5.swmr_mode = True
-        return cls(h5, path)
+            open_scan_file(path).close()      # validates format and version (a killed writer's file too)
+            try:
+                h5 = h5py.File(path, "r+", libver="latest")
+            except OSError as err:
+                if "already open for write" not in str(err):
+                    raise ScanFileError(f"cannot open {path} for writing: {err}") from err
+                _rewrite_killed(path)
+                h5 = h5py.File(path, "r+", libver="latest")
+            if swmr:
+                h5.swmr_mode = True
+        except BaseException:
+            _release(lock, path)
+            raise
+        return cls(h5, path, lock)
 
     @property
     def acquired(self) -> np.ndarray:
@@ -193,12 +210,68 @@ class ScanWriter:
     def close(self) -> None:
         if self._h5.id.valid:
             self._h5.close()
+        if self._lock is not None:
+            _release(self._lock, self.path)
+            self._lock = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".writer-lock")
+
+
+def _writer_lock(path: Path):
+    """An exclusive lock held while a process writes ``path``; the OS drops it if the process dies."""
+    import fcntl
+    import os
+
+    lock_path = _lock_path(path)
+    try:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise ScanFileError(f"cannot create the writer lock {lock_path}: {err}") from err
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise ScanFileError(f"{path} is being written by another process (lock {lock_path}); "
+                            "wait for it to finish or stop it first") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    return fd
+
+
+def _release(fd, path: Path) -> None:
+    import os
+
+    try:
+        _lock_path(path).unlink(missing_ok=True)
+    finally:
+        os.close(fd)
+
+
+def _rewrite_killed(path: Path) -> None:
+    """Copy a scan file whose writer died into a fresh file and put it in place (see open_existing)."""
+    import os
+
+    tmp = path.with_name(path.name + ".recovering")
+    try:
+        with h5py.File(path, "r", swmr=True) as src, h5py.File(tmp, "w", libver="latest") as dst:
+            for key, value in src.attrs.items():
+                dst.attrs[key] = value
+            for key in src:
+                src.copy(src[key], dst, name=key)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise ScanFileError(f"cannot recover {path} for resuming: {err}") from err
 
 
 def write_scan(path, scan: Scan, *, overwrite: bool = False) -> Path:
@@ -253,7 +326,12 @@ def open_scan_file(path, swmr: bool = False) -> h5py.File:
     try:
         h5 = h5py.File(path, "r", swmr=swmr)
     except OSError as err:
-        raise ScanFileError(f"cannot open {path} as HDF5: {err}") from err
+        if swmr or "already open for write" not in str(err):
+            raise ScanFileError(f"cannot open {path} as HDF5: {err}") from err
+        try:     # a scan being written, or whose writer was killed: SWMR readers may read it
+            h5 = h5py.File(path, "r", swmr=True)
+        except OSError as err2:
+            raise ScanFileError(f"cannot open {path} as HDF5: {err2}") from err2
     fmt = _str_attr(h5.attrs.get("format", ""))
     if fmt != FORMAT:
         h5.close()

@@ -41,7 +41,7 @@ from nlos_lab.errors import (
 )
 from nlos_lab.geometry import Setup, TimeWindow
 from nlos_lab.protocols import Protocol, parse_protocol
-from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth
+from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, resample_to_linear_axis
 from nlos_lab.scanfile import ScanWriter
 
 REFERENCE_FRAMES = 3
@@ -164,8 +164,9 @@ class ScanRunner:
 
     def __init__(self, protocol: Protocol | None, bench: Bench, out_path, *, resume: bool = False,
                  on_event: Callable[[ScanEvent], None] | None = None, stop_when_paused: bool = True,
-                 settle_s: float = 0.0):
+                 settle_s: float = 0.0, file_attrs: dict | None = None):
         self.bench = bench
+        self.file_attrs = dict(file_attrs or {})
         self.out_path = Path(out_path)
         self.resume_mode = resume
         self.on_event = on_event
@@ -228,6 +229,14 @@ class ScanRunner:
         if self.on_event is not None:
             self.on_event(ev)
 
+    def corrected_frame(self, image: np.ndarray, power: float) -> np.ndarray:
+        """A recorded frame corrected as the scan file's reader does: dark level, power, time axis."""
+        img = np.asarray(image, dtype=np.float32)
+        if self.bench.dark_counts_per_bin is not None:
+            img = img - np.float32(self.bench.dark_counts_per_bin)
+        img = img / np.float32(power)
+        return resample_to_linear_axis(img, self.time_axis_s, self.setup.window.bin_centres_s())
+
     # the run --------------------------------------------------------------------------------------------
     def run(self) -> ScanOutcome:
         """Run (or resume) the scan in this thread; returns when done, paused (if ``stop_when_paused``),
@@ -238,7 +247,8 @@ class ScanRunner:
             todo = [i for i in range(self.protocol.n_positions) if not self._writer.acquired[i]]
             self._emit("started", -1, f"{'resuming' if self.resume_mode else 'starting'} "
                        f"{self.protocol.name}: {len(todo)} of {self.protocol.n_positions} positions to acquire")
-            self._measure_reference(todo[0] if todo else 0, why="reference at the start of the scan")
+            # always at position 0's spot: a resumed scan then measures the very reference the first run did
+            self._measure_reference(0, why="reference at the start of the scan")
             for count, i in enumerate(todo):
                 if not self._gate(i):
                     return self._finish()
@@ -292,7 +302,7 @@ class ScanRunner:
                 software_version=nlos_lab.__version__, calibration_spot=bench.calibration_spot,
                 background=None if bench.dark_counts_per_bin is None else np.full(
                     (self.setup.n_pixels, self.setup.n_bins), bench.dark_counts_per_bin, np.float32),
-                time_axis_s=self.time_axis_s, ground_truth=bench.ground_truth)
+                time_axis_s=self.time_axis_s, ground_truth=bench.ground_truth, attrs=self.file_attrs)
 
     def _shutdown(self) -> None:
         try:

@@ -197,3 +197,14 @@ def test_noise_free_simulation_records_the_expected_counts(tmp_path):
     assert np.all(scan.jitter_s == 0) and np.all(scan.power == 1)
     assert scan.images.min() == 0  # 0.5 dark counts round to 0 (banker's rounding)
     assert scan.images.max() > 50
+
+
+def test_a_scan_being_written_cannot_be_opened_by_a_second_writer(tmp_path):
+    setup = default_setup(n_positions=2, n_pixels=8)
+    path = tmp_path / "busy.h5"
+    with ScanWriter.create(path, setup):
+        with pytest.raises(ScanFileError, match="being written by another process"):
+            ScanWriter.open_existing(path)
+    with ScanWriter.open_existing(path) as w:           # free again once the first writer closed
+        assert not w.acquired.any()
+    assert not (tmp_path / "busy.h5.writer-lock").exists()

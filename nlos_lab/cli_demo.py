@@ -1,0 +1,103 @@
+"""``nlos-lab demo``: the whole bench end to end on the simulated rig.
+
+Starts the simulated devices, runs a protocol through the real drivers, reconstructs live (position by
+position, on the coarse search grid) and then with a final fine pass, and writes the scan file, the
+reconstruction file, a PLY point cloud and a PNG of the depth map.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nlos_lab.errors import NlosLabError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "demo", help="simulated scan + live and final reconstruction, end to end",
+        description="Run a scan protocol on the simulated rig (simulated GD-2 on a pseudo-terminal, simulated "
+                    "SC-1 on a pyusb backend, both driven by the real drivers), reconstruct it live as each "
+                    "position is accepted, then run the final reconstruction, and write demo-scan.h5, "
+                    "demo-recon.h5, demo-points.ply and demo-depth.png into --out (replacing earlier demo "
+                    "files there).")
+    p.add_argument("--out", type=Path, default=Path("demo-out"), help="folder for the results (default demo-out)")
+    p.add_argument("--protocol", default="paper-60",
+                   help="protocol to run (default paper-60: 60 positions, the mannequin); 'preview' is quicker")
+    p.add_argument("--preset", default="balanced", help="final reconstruction preset: fast, balanced or fine")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig's noise (default 0)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from nlos_lab.live import LiveReconstruction
+    from nlos_lab.png import colourise, write_png
+    from nlos_lab.progress import ProgressBar
+    from nlos_lab.protocols import load_protocol
+    from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
+    from nlos_lab.reconstruct.ply import write_ply
+    from nlos_lab.scanfile import read_scan
+    from nlos_lab.sequencer import ScanRunner
+    from sim_devices.bench import open_sim_bench
+
+    params = preset(args.preset)
+    protocol = load_protocol(args.protocol)
+    out = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise NlosLabError(f"cannot create the output folder {out}: {err}") from err
+    scan_path, recon_path = out / "demo-scan.h5", out / "demo-recon.h5"
+    ply_path, png_path = out / "demo-points.ply", out / "demo-depth.png"
+    for old in (scan_path, recon_path, ply_path, png_path):
+        old.unlink(missing_ok=True)
+    scene = protocol.scene or "patch"
+    print(f"demo: protocol {protocol.name} ({protocol.n_positions} positions), hidden scene {scene}", file=sys.stderr)
+    t0 = time.perf_counter()
+    bar = ProgressBar("scan + live reconstruction", protocol.n_positions, unit="positions")
+    state: dict = {"live": None, "done": 0}
+
+    with open_sim_bench(scene, seed=args.seed) as bench:
+        runner = ScanRunner(protocol, bench, scan_path)
+
+        def on_event(ev):
+            if ev.kind == "started":
+                state["live"] = LiveReconstruction(runner.setup, usable_pixels=bench.calibration_spot.pixel_mask(
+                    runner.setup.n_pixels), params=params)
+            elif ev.kind == "accepted":
+                state["live"].submit(ev.position, runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
+                state["done"] += 1
+                bar(state["done"], protocol.n_positions)
+            elif ev.kind in ("rejected", "fault", "paused", "failed"):
+                print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
+
+        runner.on_event = on_event
+        outcome = runner.run()
+    live = state["live"].close() if state["live"] is not None else None
+    if outcome.state != "done":
+        raise NlosLabError(f"the demo scan ended {outcome.state}: {outcome.reason}")
+    t_scan = time.perf_counter() - t0
+    if live is not None:
+        print(f"live reconstruction: {live.positions} positions on a {live.grid.shape} grid, "
+              f"{live.update_s * 1e3:.0f} ms per position", file=sys.stderr)
+    scan = read_scan(scan_path)
+    print(f"final reconstruction, preset {params.preset} ...", file=sys.stderr)
+    recon = reconstruct(scan, params, source_scan=str(scan_path.resolve()),
+                        progress=lambda msg: print(f"  {msg}", file=sys.stderr))
+    write_reconstruction(recon_path, recon)
+    write_ply(ply_path, recon.surface.points, recon.surface.confidence)
+    depth = recon.depth_map
+    # the depth map (u right, v up) as an image: rows from the top, nearest the wall dark
+    write_png(png_path, colourise(np.flipud(depth.T)), scale=max(1, 320 // max(depth.shape)))
+    finite = depth[np.isfinite(depth)]
+    print(f"scan: {scan_path} ({outcome.acquired} positions, {t_scan:.1f} s)")
+    print(f"reconstruction: {recon_path} (grid {recon.grid.shape}, {recon.timings['total_s']:.1f} s)")
+    print(f"points: {ply_path} ({len(recon.points)} surface points)")
+    if finite.size:
+        print(f"depth map: {png_path} (depth {finite.min() * 100:.1f}–{finite.max() * 100:.1f} cm from the wall)")
+    else:
+        print(f"depth map: {png_path} (no surface above the confidence threshold)")
+    return 0

@@ -1,0 +1,49 @@
+"""``nlos-lab devices probe`` and ``nlos-lab sim-devices``: reach devices by name from the command line.
+
+The concrete drivers and simulated devices are imported inside the commands, so the core never names
+them at import time.
+"""
+
+from __future__ import annotations
+
+from nlos_lab.errors import NlosLabError
+
+
+def register(sub) -> None:
+    dev = sub.add_parser("devices", help="talk to the devices (probe: connect, print identity and status)")
+    dsub = dev.add_subparsers(dest="devices_command", metavar="ACTION")
+    dsub.required = True
+    probe = dsub.add_parser("probe", help="connect, print identity and status, disconnect",
+                            description="Connect to the GD-2 galvo and/or the SC-1 camera, print what they say "
+                                        "about themselves, and disconnect. Nothing moves.")
+    probe.add_argument("--galvo", metavar="PORT_OR_URL",
+                       help="GD-2 serial port or pyserial URL (/dev/ttyUSB0, /dev/pts/N, socket://127.0.0.1:PORT)")
+    probe.add_argument("--camera", metavar="VID:PID[:SERIAL]",
+                       help="SC-1 USB vendor and product id in hex, optionally its serial number (1209:5c01)")
+    probe.add_argument("--camera-sim", metavar="HOST:PORT", default=None,
+                       help="reach the simulated SC-1 of `nlos-lab sim-devices` (default: $NLOS_SC1_SIM; "
+                            "unset: real USB)")
+    probe.set_defaults(func=_run_probe)
+    sim = sub.add_parser("sim-devices", help="run the simulated rig (GD-2 on a pty and TCP, SC-1 on a TCP bridge) "
+                                             "until Ctrl-C")
+    from sim_devices import run_rig
+
+    run_rig.add_arguments(sim)
+    sim.set_defaults(func=run_rig.run)
+
+
+def _run_probe(args) -> int:
+    if not args.galvo and not args.camera:
+        raise NlosLabError("devices probe needs --galvo PORT_OR_URL and/or --camera VID:PID[:SERIAL]")
+    if args.galvo:
+        from drivers.probe import probe_galvo
+
+        for line in probe_galvo(args.galvo):
+            print(line)
+    if args.camera:
+        from drivers.probe_camera import probe_camera
+        from sim_devices.usb_bridge import backend_from_env
+
+        for line in probe_camera(args.camera, backend=backend_from_env(args.camera_sim)):
+            print(line)
+    return 0
