@@ -1,0 +1,278 @@
+"""The speed–accuracy trade of the reconstruction, measured on simulated scenes with ground truth.
+
+For each preset (end to end: coarse pass, fine grid, filter, confidence, surfaces) on ``patch``,
+``letters-iti`` and ``mannequin``, and for sweeps of the fine voxel size, the input downsampling and the
+number of laser positions (on ``letters-iti``, fine pass only, on the box the balanced coarse pass found),
+it measures the reconstruction time (median of ``--repeats`` runs) and the accuracy:
+
+* depth error on planar targets: |dominant depth − true depth| of the surface points on each flat
+  target's footprint (the patch; each letter), the largest over the scene's targets;
+* Chamfer distance between the surface points and the true surface samples;
+* outlier fraction: surface points more than 1 cm from the true surface.
+
+Writes the table to docs/benchmarks.md (section "Speed–accuracy trade-off (bench/tradeoff.py)") and a
+plot to docs/tradeoff.png. The scans are simulated once at the paper's size (60 positions × 672 pixels
+× 512 bins, noise, jitter and power drift); fewer positions are taken as evenly spread subsets.
+
+    python bench/tradeoff.py [--repeats 3] [--fine-repeats 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import ROOT, machine_line, markdown_table, update_section  # noqa: E402
+
+from nlos_lab.geometry import default_setup  # noqa: E402
+from nlos_lab.reconstruct import preset, reconstruct  # noqa: E402
+from nlos_lab.reconstruct.accuracy import chamfer_distance, dominant_depth, on_footprint, outlier_fraction  # noqa: E402
+from nlos_lab.scan import Scan  # noqa: E402
+from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene  # noqa: E402
+from nlos_lab.simulate import simulate_scan  # noqa: E402
+
+SECTION = "Speed–accuracy trade-off (bench/tradeoff.py)"
+PNG = ROOT / "docs" / "tradeoff.png"
+
+
+def subset_positions(scan: Scan, n: int) -> Scan:
+    """The scan restricted to ``n`` laser positions spread evenly over the acquired ones."""
+    idx = np.unique(np.linspace(0, scan.setup.n_positions - 1, n).round().astype(int))
+    return replace(scan, setup=scan.setup.subset(positions=idx), images=scan.images[idx],
+                   acquired=scan.acquired[idx], jitter_s=scan.jitter_s[idx], power=scan.power[idx])
+
+
+def planar_targets(scene) -> list[tuple[np.ndarray, float]]:
+    if scene.name == "patch":
+        return [(scene.points, float(scene.points[:, 2].mean()))]
+    if scene.name == "letters-iti":
+        return [(scene.points[scene.part == k], LETTERS_DEPTH_M[k]) for k in range(3)]
+    return []
+
+
+def accuracy(recon, scene) -> dict:
+    pts = recon.points
+    errors = []
+    for footprint, depth in planar_targets(scene):
+        on = on_footprint(pts, footprint)
+        errors.append(abs(dominant_depth(pts[on, 2]) - depth) if on.sum() >= 3 else float("nan"))
+    return {"depth_mm": max(errors) * 1e3 if errors else None, "chamfer_mm": chamfer_distance(pts, scene.points) * 1e3,
+            "outliers": outlier_fraction(pts, scene.points), "points": len(pts)}
+
+
+def measure(scan, scene, params, repeats: int, box=None) -> dict:
+    times, bp_times = [], []
+    recon = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        recon = reconstruct(scan, params, box=box)
+        times.append(time.perf_counter() - t0)
+        bp_times.append(recon.timings["backprojection_s"])
+    out = accuracy(recon, scene)
+    out.update(total_s=statistics.median(times), bp_s=statistics.median(bp_times), runs=repeats,
+               updates=recon.timings["updates"], grid=recon.grid.shape, recon=recon)
+    return out
+
+
+def fmt(v, spec=".2f") -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "—"
+    return format(v, spec)
+
+
+def row(kind, scene_name, setting, m) -> list:
+    rate = m["updates"] / m["bp_s"] / 1e9 if m["bp_s"] > 0 else float("nan")
+    return [kind, scene_name, setting, "×".join(map(str, m["grid"])), fmt(m["total_s"]), fmt(m["bp_s"]),
+            fmt(m["updates"] / 1e9), fmt(rate), m["runs"], fmt(m["depth_mm"]), fmt(m["chamfer_mm"]),
+            fmt(100 * m["outliers"], ".1f"), m["points"]]
+
+
+HEADER = ["run", "scene", "setting", "fine grid", "total s", "backproj. s", "G updates", "G upd/s", "runs",
+          "depth err mm", "Chamfer mm", "outliers %", "points"]
+
+
+def plot(series: dict, path: Path) -> None:
+    """Time (log) against Chamfer distance for each sweep, drawn with Qt offscreen into a PNG."""
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PySide6.QtCore import QPointF, QRectF, Qt
+    from PySide6.QtGui import QColor, QFont, QGuiApplication, QImage, QPainter, QPen
+
+    app = QGuiApplication.instance() or QGuiApplication([])
+    w, h, left, right, top, bottom = 960, 560, 80, 250, 40, 60
+    img = QImage(w, h, QImage.Format.Format_RGB32)
+    img.fill(QColor("white"))
+    p = QPainter(img)
+    p.setRenderHint(QPainter.RenderHint.Antialiasing)
+    p.setFont(QFont("Sans", 10))
+    pts = [(t, c) for s in series.values() for t, c, _ in s if np.isfinite(c) and t > 0]
+    t_lo, t_hi = min(t for t, _ in pts) / 1.5, max(t for t, _ in pts) * 1.5
+    c_hi = max(c for _, c in pts) * 1.15
+
+    def xy(t, c):
+        x = left + (np.log10(t) - np.log10(t_lo)) / (np.log10(t_hi) - np.log10(t_lo)) * (w - left - right)
+        y = h - bottom - c / c_hi * (h - top - bottom)
+        return QPointF(float(x), float(y))
+
+    p.setPen(QPen(QColor("black"), 1))
+    p.drawRect(QRectF(left, top, w - left - right, h - top - bottom))
+    for dec in range(int(np.floor(np.log10(t_lo))), int(np.ceil(np.log10(t_hi))) + 1):
+        for m in (1, 2, 5):
+            t = m * 10.0**dec
+            if t_lo <= t <= t_hi:
+                pt = xy(t, 0)
+                p.drawLine(pt, QPointF(pt.x(), pt.y() + 5))
+                p.drawText(QRectF(pt.x() - 30, pt.y() + 6, 60, 16), Qt.AlignmentFlag.AlignCenter, f"{t:g}")
+    for k in range(6):
+        c = c_hi * k / 5
+        pt = xy(t_lo, c)
+        p.drawLine(QPointF(pt.x() - 5, pt.y()), pt)
+        p.drawText(QRectF(pt.x() - 60, pt.y() - 8, 52, 16), Qt.AlignmentFlag.AlignRight, f"{c:.1f}")
+    p.drawText(QRectF(left, h - 28, w - left - right, 20), Qt.AlignmentFlag.AlignCenter,
+               "reconstruction time, s (median, log scale)")
+    p.save()
+    p.translate(18, h / 2)
+    p.rotate(-90)
+    p.drawText(QRectF(-150, -10, 300, 20), Qt.AlignmentFlag.AlignCenter, "Chamfer distance to the truth, mm")
+    p.restore()
+    p.drawText(QRectF(left, 8, w - left - right, 24), Qt.AlignmentFlag.AlignCenter,
+               "nlos-lab reconstruction, letters-iti (60 × 672 × 512): speed vs accuracy, 2-core machine")
+    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
+    for n, (name, s) in enumerate(series.items()):
+        col = QColor(colours[n % len(colours)])
+        p.setPen(QPen(col, 2))
+        good = [(t, c, lab) for t, c, lab in s if np.isfinite(c) and t > 0]
+        for (t0, c0, _), (t1, c1, _) in zip(good, good[1:], strict=False):
+            p.drawLine(xy(t0, c0), xy(t1, c1))
+        for t, c, lab in good:
+            pt = xy(t, c)
+            p.setBrush(col)
+            p.drawEllipse(pt, 4, 4)
+            p.drawText(QPointF(pt.x() + 6, pt.y() - 6), lab)
+        ly = top + 10 + 22 * n
+        p.drawLine(QPointF(w - right + 15, ly), QPointF(w - right + 40, ly))
+        p.setPen(QPen(QColor("black"), 1))
+        p.drawText(QPointF(w - right + 46, ly + 4), name)
+    p.end()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not img.save(str(path), "PNG"):
+        raise OSError(f"could not write {path}")
+    del app
+
+
+SERIES = (("voxel size", "voxel size (5 → 1.7 mm)"), ("downsampling", "downsampling (pixels = time)"),
+          ("positions", "laser positions"))
+
+
+def series_from_rows(rows) -> dict:
+    """The plot's curves (time, Chamfer, label) from table rows: the presets on letters-iti and each sweep."""
+    t_col, c_col = HEADER.index("total s"), HEADER.index("Chamfer mm")
+    series = {"presets, end to end": []}
+    for _, label in SERIES:
+        series[label] = []
+    for r in rows:
+        kind, scene_name, setting = str(r[0]), str(r[1]), str(r[2])
+        point = (float(r[t_col]), float(r[c_col]) if r[c_col] != "—" else float("nan"))
+        if kind == "preset" and scene_name == "letters-iti":
+            series["presets, end to end"].append((*point, setting))
+        for prefix, label in SERIES:
+            if kind == "sweep" and setting.startswith(prefix):
+                series[label].append((*point, setting[len(prefix):].strip()))
+    return series
+
+
+def rows_from_markdown() -> list[list[str]]:
+    """The table rows of this script's section of docs/benchmarks.md (for --plot-only)."""
+    from _report import BENCHMARKS_MD
+
+    text = BENCHMARKS_MD.read_text()
+    start = text.index(f"## {SECTION}")
+    end = text.find("\n## ", start + 1)
+    lines = text[start:end if end > 0 else None].splitlines()
+    cells = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines if ln.startswith("| ")]
+    return [c for c in cells[1:] if c and c[0] in ("preset", "sweep")]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="runs per setting (the median time is reported)")
+    ap.add_argument("--fine-repeats", type=int, default=1,
+                    help="runs for settings whose first run takes over 8 s (default 1, to bound the total)")
+    ap.add_argument("--plot-only", action="store_true",
+                    help="redraw docs/tradeoff.png from the table already in docs/benchmarks.md, measure nothing")
+    args = ap.parse_args(argv)
+    if args.plot_only:
+        plot(series_from_rows(rows_from_markdown()), PNG)
+        print(f"redrew {PNG} from docs/benchmarks.md")
+        return 0
+    t_start = time.perf_counter()
+    scenes = {name: make_scene(name) for name in ("patch", "letters-iti", "mannequin")}
+    scans = {}
+    for name, scene in scenes.items():
+        t0 = time.perf_counter()
+        scans[name] = simulate_scan(scene, setup=default_setup(n_positions=60, n_pixels=672), seed=7)
+        print(f"simulated {name} (60 × 672 × 512) in {time.perf_counter() - t0:.1f} s", flush=True)
+    reconstruct(scans["patch"], preset("fast"))          # compile / load the numba kernels
+
+    def run(scan, scene, params, box=None):
+        first = measure(scan, scene, params, 1, box)
+        n = args.fine_repeats if first["total_s"] > 8.0 else args.repeats
+        return first if n <= 1 else measure(scan, scene, params, n, box)
+
+    rows = []
+    letters_box = None
+    for scene_name, scan in scans.items():
+        for name in ("fast", "balanced", "fine"):
+            m = run(scan, scenes[scene_name], preset(name))
+            rows.append(row("preset", scene_name, name, m))
+            print(" | ".join(map(str, rows[-1])), flush=True)
+            if scene_name == "letters-iti" and name == "balanced":
+                corners = m["recon"].grid.corners()
+                letters_box = [v for k in range(3) for v in (corners[:, k].min(), corners[:, k].max())]
+    letters, scene = scans["letters-iti"], scenes["letters-iti"]
+    base = preset("balanced")
+    sweeps = [(f"voxel size {v * 1e3:g} mm", letters, base.with_(voxel_size_m=v))
+              for v in (0.005, 0.004, 0.003, 0.002, 0.0017)]
+    sweeps += [(f"downsampling /{n}", letters, base.with_(pixel_factor=n, time_factor=n)) for n in (1, 2, 4, 8)]
+    sweeps += [(f"positions {n}", subset_positions(letters, n), base) for n in (60, 30, 15, 8)]
+    for setting, scan, params in sweeps:
+        m = run(scan, scene, params, letters_box)
+        rows.append(row("sweep", "letters-iti", setting, m))
+        print(" | ".join(map(str, rows[-1])), flush=True)
+    plot(series_from_rows(rows), PNG)
+    total = time.perf_counter() - t_start
+    body = "\n".join([
+        f"Machine: {machine_line()}. Written by `python bench/tradeoff.py --repeats {args.repeats} "
+        f"--fine-repeats {args.fine_repeats}` in {total:.0f} s (including simulating the three scans).",
+        "",
+        "Scans simulated at the paper's size (60 positions × 672 pixels × 512 bins of 2 ps, noise, jitter, "
+        "power drift, calibration spot). *preset* rows run the whole pipeline (coarse pass → fine grid → "
+        "filter → confidence → surfaces); *sweep* rows run the fine pass alone (`--box`) on the world-aligned "
+        "box around the grid the balanced preset's coarse pass set up for `letters-iti` (larger than that "
+        "tilted grid), changing one setting of `balanced` (3 mm voxels, pixels /2). "
+        "Times are medians of `runs` runs (settings whose first run took over 8 s are run `--fine-repeats` "
+        "times to keep the total near 5 minutes on 2 shared cores). Depth error: the largest, over the scene's "
+        "planar targets (the patch; each letter), of |mode of the surface depths on the target's footprint − "
+        "true depth|. Chamfer: mean of the two mean nearest-neighbour distances between the surface points "
+        "and the true surface samples. Outliers: surface points more than 1 cm from the true surface. "
+        "`mannequin` has no planar target. The machine is shared with other work, so times carry tens of "
+        "percent of noise.",
+        "",
+        markdown_table(HEADER, rows),
+        "",
+        "![speed vs accuracy](tradeoff.png)",
+    ])
+    update_section(SECTION, body)
+    print(f"wrote docs/benchmarks.md section and {PNG} in {total:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

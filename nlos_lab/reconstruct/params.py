@@ -1,0 +1,86 @@
+"""Reconstruction parameters and the presets ``fast``, ``balanced`` and ``fine``.
+
+What each preset costs and delivers, measured by ``bench/tradeoff.py``, is in docs/reconstruction.md
+and docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+from nlos_lab.errors import InvalidParameterError
+from nlos_lab.reconstruct.filters import FILTERS
+from nlos_lab.reconstruct.measurements import check_factor
+
+
+@dataclass(frozen=True)
+class ReconParams:
+    """Everything that decides a reconstruction (SI units)."""
+
+    preset: str = "balanced"
+    voxel_size_m: float = 3.0e-3        # fine pass voxel pitch (all three axes)
+    pixel_factor: int = 2               # fine pass input downsampling (pixels)
+    time_factor: int = 1                # fine pass input downsampling (time bins)
+    alpha: float = 1.0                  # distance weight (r2·r3)^α
+    filter: str = "d2w"                 # "d2w" (paper) or "log"
+    log_sigma_m: float = 3.0e-3         # LoG width when filter == "log"
+    conf_k: float = 20.0
+    conf_v0: float = 0.3
+    conf_window: int = 20               # voxels (fine pass)
+    threshold: float = 0.5              # confidence a surface point needs
+    coarse_voxel_m: float = 8.0e-3
+    coarse_pixel_factor: int = 8
+    coarse_time_factor: int = 4
+    coarse_threshold: float = 0.5
+    coarse_conf_window: int = 20
+    coarse_min_heat: float = 0.6        # drop coarse parts whose peak heat is below this × the maximum
+    margin_m: float = 0.015             # added around the object's coarse voxels
+    orient: str = "pca"                 # fine grid axes: "pca" (paper) or "wall"
+    max_voxels: int = 20_000_000        # refuse larger grids (memory: ~16 bytes per voxel and stage)
+    chunk_positions: int = 15           # positions per kernel call (progress granularity; each call
+                                        # recomputes the per-voxel pixel terms, so not too few)
+
+    def __post_init__(self):
+        for name in ("voxel_size_m", "coarse_voxel_m", "log_sigma_m", "conf_k"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise InvalidParameterError(f"{name} must be a positive number, got {value!r}")
+        for name in ("pixel_factor", "time_factor", "coarse_pixel_factor", "coarse_time_factor",
+                     "conf_window", "coarse_conf_window", "max_voxels", "chunk_positions"):
+            check_factor(name, getattr(self, name))
+        if not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise InvalidParameterError(f"alpha must be >= 0, got {self.alpha}")
+        if self.filter not in FILTERS:
+            raise InvalidParameterError(f"unknown filter {self.filter!r}; choose one of {', '.join(FILTERS)}")
+        if self.orient not in ("pca", "wall"):
+            raise InvalidParameterError(f"unknown grid orientation {self.orient!r}; choose 'pca' or 'wall'")
+        if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise InvalidParameterError(f"margin_m must be >= 0, got {self.margin_m}")
+        if not (math.isfinite(self.coarse_min_heat) and 0 <= self.coarse_min_heat <= 1):
+            raise InvalidParameterError(f"coarse_min_heat must be in [0, 1], got {self.coarse_min_heat}")
+        for name in ("threshold", "coarse_threshold", "conf_v0"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and -1 < value < 1):
+                raise InvalidParameterError(f"{name} must be in (-1, 1), got {value}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def with_(self, **changes) -> ReconParams:
+        return replace(self, **changes)
+
+
+PRESETS: dict[str, ReconParams] = {
+    "fast": ReconParams(preset="fast", voxel_size_m=5.0e-3, pixel_factor=4, time_factor=2),
+    "balanced": ReconParams(preset="balanced", voxel_size_m=3.0e-3, pixel_factor=2, time_factor=1),
+    "fine": ReconParams(preset="fine", voxel_size_m=1.7e-3, pixel_factor=1, time_factor=1),
+}
+
+
+def preset(name: str) -> ReconParams:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise InvalidParameterError(
+            f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
