@@ -23,6 +23,13 @@ def register(sub) -> None:
     p.add_argument("--sim", action="store_true",
                    help="run on the simulated rig (simulated GD-2 on a pseudo-terminal, simulated SC-1 on a pyusb "
                         "backend, driven by the real drivers); the scene is the protocol's [simulation] scene")
+    p.add_argument("--galvo", metavar="PORT_OR_URL", help="real bench: the GD-2's serial port or pyserial URL")
+    p.add_argument("--camera", metavar="VID:PID[:SERIAL]", help="real bench: the SC-1's USB address (1209:5c01)")
+    p.add_argument("--camera-sim", metavar="HOST:PORT", default=None,
+                   help="real bench: reach the camera of `nlos-lab sim-devices` over its bridge ($NLOS_SC1_SIM)")
+    p.add_argument("--bench", type=Path, metavar="TOML",
+                   help="real bench: its description (origins, wall pixels in metres, time origin in s, calibration "
+                        "spot); `nlos-lab sim-devices --write-bench FILE` writes the simulated rig's")
     p.add_argument("--out", type=Path, help="scan file to write (default: the protocol's [output] path)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the simulated rig's noise, jitter and power drift (default 0; on --resume the "
@@ -42,8 +49,10 @@ def run(args) -> int:
     if bool(args.protocol) == bool(args.resume):
         raise NlosLabError("give either --protocol FILE (new scan) or --resume SCAN (finish a partial scan)")
     if not args.sim:
-        raise NlosLabError("only the simulated rig is wired into the command line so far: add --sim "
-                           "(real devices: see `nlos-lab devices probe` and the scripting API in docs/protocols.md)")
+        missing = [f"--{n}" for n in ("galvo", "camera", "bench") if not getattr(args, n)]
+        if missing:
+            raise NlosLabError(f"a scan needs --sim (the simulated rig) or a real bench: {', '.join(missing)} "
+                               "missing")
     seed = args.seed
     if args.resume:
         out = args.resume
@@ -63,8 +72,6 @@ def run(args) -> int:
             raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
         given = protocol
     seed = 0 if seed is None else seed
-    from sim_devices.bench import open_sim_bench
-
     bar = ProgressBar("scanning", protocol.n_positions, unit="positions")
     done = [0]
 
@@ -75,7 +82,7 @@ def run(args) -> int:
         elif ev.kind in ("rejected", "retake", "fault", "reconnected", "paused", "reference", "failed"):
             print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
-    with open_sim_bench(protocol.scene or "patch", seed=seed, realistic_timing=args.realistic_timing) as bench:
+    with _open(args, protocol, seed) as bench:
         runner = ScanRunner(given, bench, out, resume=bool(args.resume), on_event=on_event,
                             file_attrs={"simulation_seed": seed})
         already = 0
@@ -88,10 +95,30 @@ def run(args) -> int:
         print(f"scan complete: {summary}")
         return 0
     if outcome.state == "paused":
-        print(f"scan paused ({outcome.reason}): {summary}; finish it with: nlos-lab scan --resume {out} --sim",
+        print(f"scan paused ({outcome.reason}): {summary}; finish it with: nlos-lab scan --resume {out}"
+              + (" --sim" if args.sim else " --galvo ... --camera ... --bench ..."),
               file=sys.stderr)
         return EXIT_PAUSED
     if outcome.state == "aborted":
         print(f"scan aborted: {summary}", file=sys.stderr)
         return EXIT_ABORTED
     raise NlosLabError(f"scan failed ({outcome.reason}); {summary} are safe in the file")
+
+
+def _open(args, protocol, seed):
+    if args.sim:
+        from sim_devices.bench import open_sim_bench
+
+        return open_sim_bench(protocol.scene or "patch", seed=seed, realistic_timing=args.realistic_timing)
+    from nlos_lab.benchfile import load_bench_description
+    from nlos_lab.scripting import open_bench
+
+    desc = load_bench_description(args.bench)
+    backend = None
+    if args.camera_sim:
+        from sim_devices.usb_bridge import backend_from_env
+
+        backend = backend_from_env(args.camera_sim)
+    return open_bench(galvo=args.galvo, camera=args.camera, geometry=desc.geometry, time_origin_s=desc.time_origin_s,
+                      calibration_spot=desc.calibration_spot, dark_counts_per_bin=desc.dark_counts_per_bin,
+                      camera_backend=backend)

@@ -32,12 +32,13 @@ class ScanResult:
 def open_bench(*, sim: bool = False, scene: str = "patch", seed: int = 0, transport: str = "pty",
                galvo: str | None = None, camera: str | None = None, geometry: Setup | None = None,
                time_origin_s: float | None = None, calibration_spot: CalibrationSpot | None = None,
-               dark_counts_per_bin: float | None = None) -> Bench:
+               dark_counts_per_bin: float | None = None, camera_backend=None) -> Bench:
     """A bench to run protocols on.
 
     ``sim=True``: the simulated rig (``scene``, ``seed``, galvo over ``transport`` "pty" or "tcp").
-    Otherwise real devices: ``galvo`` a pyserial port or URL, ``camera`` "VID:PID[:SERIAL]", and the
-    bench's measured ``geometry`` (origins, wall pixels), ``time_origin_s`` and ``calibration_spot``.
+    Otherwise real devices: ``galvo`` a pyserial port or URL, ``camera`` "VID:PID[:SERIAL]" (on the USB
+    bus, or on ``camera_backend``), and the bench's measured ``geometry`` (origins, wall pixels),
+    ``time_origin_s`` and ``calibration_spot`` (see :mod:`nlos_lab.benchfile`).
     """
     if sim:
         from sim_devices.bench import open_sim_bench
@@ -50,8 +51,8 @@ def open_bench(*, sim: bool = False, scene: str = "patch", seed: int = 0, transp
     from drivers.gd2 import GD2Galvo
     from drivers.sc1 import SC1Camera
 
-    return Bench(GD2Galvo(galvo), SC1Camera.from_address(camera), geometry, float(time_origin_s),
-                 calibration_spot, dark_counts_per_bin)
+    return Bench(GD2Galvo(galvo), SC1Camera.from_address(camera, backend=camera_backend), geometry,
+                 float(time_origin_s), calibration_spot, dark_counts_per_bin)
 
 
 def run_protocol(protocol: Protocol | str | Path, bench: Bench, out, *, on_event=None,

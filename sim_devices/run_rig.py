@@ -90,6 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realistic-timing", action="store_true",
                         help="real-time galvo settling and camera exposure (exposure x frames summed + "
                              "40 ms readout per frame); default: instant")
+    parser.add_argument("--write-bench", metavar="TOML", default=None,
+                        help="write the rig's bench description (geometry, time origin, calibration spot) to this "
+                             "file, for `nlos-lab scan --bench`")
     parser.add_argument("--duration-s", type=float, default=None,
                         help="stop after this many seconds (default: run until Ctrl-C)")
 
@@ -103,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
                         camera_port=args.camera_port, galvo_port=args.galvo_port,
                         realistic_timing=args.realistic_timing, link_dir=args.link_dir)
     try:
+        if args.write_bench:
+            from nlos_lab.benchfile import write_bench_description
+
+            r = running.rig
+            write_bench_description(args.write_bench, r.setup, r.time_origin_s, r.calibration_spot,
+                                    r.noise.dark_counts_per_bin)
+            print(f"bench description: {args.write_bench}")
         for line in running.describe():
             print(line)
         print("running; Ctrl-C to stop" if args.duration_s is None else f"running for {args.duration_s:g} s",

@@ -1,0 +1,65 @@
+"""`nlos-lab scan` on a "real" bench: the drivers reach devices in another process (`nlos-lab sim-devices`:
+the GD-2 on a pseudo-terminal, the SC-1 behind its TCP bridge) and the bench geometry comes from a bench
+description file, as on the lab's hardware."""
+
+import re
+import subprocess
+import sys
+import time
+
+import pytest
+
+from nlos_lab.scanfile import read_scan
+
+PROTOCOL = """
+name = "remote"
+[scan]
+pattern = "lines"
+positions = 4
+lines = 2
+[simulation]
+scene = "patch"
+"""
+
+
+@pytest.fixture()
+def sim_devices(tmp_path):
+    bench = tmp_path / "bench.toml"
+    log = (tmp_path / "sim.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", "--scene", "patch",
+                             "--write-bench", str(bench), "--duration-s", "120", "--link-dir", str(tmp_path)],
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        text = ""
+        while "running" not in text and time.monotonic() < deadline:
+            time.sleep(0.1)
+            text = (tmp_path / "sim.log").read_text()
+            assert proc.poll() is None, text
+        pty = re.search(r"pty (\S+)", text).group(1)
+        bridge = re.search(r"TCP bridge (\S+)", text).group(1)
+        camera = re.search(r"camera SC-1 (\S+):", text).group(1)
+        yield pty, camera, bridge, bench
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        log.close()
+
+
+def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):
+    pty, camera, bridge, bench = sim_devices
+    (tmp_path / "p.toml").write_text(PROTOCOL)
+    out = tmp_path / "remote.h5"
+    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", str(tmp_path / "p.toml"),
+                          "--galvo", pty, "--camera", camera, "--camera-sim", bridge, "--bench", str(bench),
+                          "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    scan = read_scan(out)
+    assert scan.acquired.all() and scan.images.max() > 100
+
+
+def test_a_real_bench_needs_its_devices_and_description(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", "preview",
+                          "--galvo", "/dev/null", "--out", str(tmp_path / "x.h5")], capture_output=True, text=True)
+    assert res.returncode == 2
+    assert res.stderr.strip().endswith("--camera, --bench missing")
