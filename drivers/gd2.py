@@ -181,6 +181,17 @@ class GD2Galvo(GalvoScanner):
         self._fault_events.append(flags)
         self.fault_log.append((time.monotonic(), flags))
 
+    def _take_unsolicited(self, line: bytes) -> None:
+        """A line that is no reply: a ``FAULT`` report is recorded, anything else discarded."""
+        try:
+            flags = proto.parse_fault(proto.unframe(line))
+        except proto.FrameError:
+            flags = None
+        if flags is None:
+            self._discard(line)
+        else:
+            self._record_fault(flags)
+
     def _discard(self, line: bytes) -> None:
         self.discarded_lines.append(line)
         del self.discarded_lines[:-100]
@@ -202,14 +213,7 @@ class GD2Galvo(GalvoScanner):
             if self._is_banner(line):
                 reset = True
                 continue
-            try:
-                flags = proto.parse_fault(proto.unframe(line))
-            except proto.FrameError:
-                flags = None
-            if flags is None:
-                self._discard(line)
-            else:
-                self._record_fault(flags)
+            self._take_unsolicited(line)
         if rest:
             self._discard(rest)
         if reset:
@@ -282,14 +286,7 @@ class GD2Galvo(GalvoScanner):
             if self._is_banner(line):
                 self.banner_seen = True
                 continue
-            try:
-                flags = proto.parse_fault(proto.unframe(line))
-            except proto.FrameError:
-                flags = None
-            if flags is None:
-                self._discard(line)
-            else:
-                self._record_fault(flags)
+            self._take_unsolicited(line)
         if not self.banner_seen:
             payload = proto.frame("*IDN?")  # sent once: a valid reply means the board was already running
             self._drain(0.0, "*IDN?")

@@ -31,6 +31,15 @@ import tty
 IDLE_POLL_S = 0.005
 
 
+
+def _poll_wait(link, longest_s: float = 0.05) -> float:
+    """How long a server may block before the link's next scheduled output is due."""
+    if link is not None:
+        due = link.next_due()
+        if due is not None:
+            return min(longest_s, max(0.0, due - time.monotonic()))
+    return longest_s
+
 class PtyPort:
     """A raw pty pair whose slave the host opens; the master side is read and written here."""
 
@@ -110,11 +119,7 @@ class PtyServer:
     def _run(self) -> None:
         link = None
         while not self._stop.is_set():
-            wait = 0.05
-            if link is not None:
-                due = link.next_due()
-                if due is not None:
-                    wait = min(wait, max(0.0, due - time.monotonic()))
+            wait = _poll_wait(link)
             connected, readable = self._port.host_connected(wait)
             if not connected:
                 if link is not None:
@@ -182,11 +187,7 @@ class TcpServer:
                 client = None
 
         while not self._stop.is_set():
-            wait = 0.05
-            if link is not None:
-                due = link.next_due()
-                if due is not None:
-                    wait = min(wait, max(0.0, due - time.monotonic()))
+            wait = _poll_wait(link)
             watched = [self._listener] + ([client] if client is not None else [])
             readable, _, _ = select.select(watched, [], [], wait)
             if self._listener in readable:
