@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import tempfile
 import time
@@ -82,8 +83,11 @@ def main(argv=None) -> int:
     rows = []
     for label, scene in cases:
         setup, _ = fit_time_window(default_setup(), scene.points)
-        med, times = median_time(lambda setup=setup, scene=scene: render_expected(setup, scene),
-                                 repeats=args.repeats)
+        def cold(setup=setup, scene=scene):
+            scene.__dict__.pop("_camera_side_cache", None)     # time the whole render, camera side included
+            render_expected(setup, scene)
+
+        med, times = median_time(cold, repeats=args.repeats)
         base_pos = 1 if scene.n_samples > 2000 else 2
         per_pos = numpy_baseline(setup, scene.subset(np.arange(min(scene.n_samples, 500))), base_pos)
         base_total = per_pos * setup.n_positions * scene.n_samples / min(scene.n_samples, 500)
@@ -94,9 +98,13 @@ def main(argv=None) -> int:
     table = markdown_table(["scene", "samples", "N×P×T", "render median (s)", "range (s)",
                             "numpy baseline (s, extrapolated)", "speed-up"], rows)
     print(table)
-    body = (f"`python bench/forward.py --repeats {args.repeats}` on {machine_line()}.\n\n{table}\n\n"
+    load = os.getloadavg()[0]
+    body = (f"`python bench/forward.py --repeats {args.repeats}` on {machine_line()}; load average "
+            f"{load:.1f} when it finished (other work shared the 2 cores).\n\n{table}\n\n"
             "Render = `nlos_lab.forward.render_expected`, noise-free expected counts, after one untimed "
-            "warm-up run (numba compilation excluded). Baseline: the same physics in plain numpy (loop over "
+            "warm-up run (numba compilation excluded), the scene's cached camera-side terms dropped before "
+            "each run (a rig rendering one spot at a time reuses them: ~0.1 s per mannequin spot). "
+            "Baseline: the same physics in plain numpy (loop over "
             "positions and samples, erf-integrated response), timed on ≤ 500 samples and 1–2 positions and "
             "scaled linearly. Target of the foundation issue: the 10 000-sample mesh under 10 s.")
     if not args.no_write:

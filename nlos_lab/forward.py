@@ -164,17 +164,30 @@ def _render(path_a, gain_a, path_b, gain_b, offsets_s, time_start_s, time_bin_s,
                 out[i, j, k] += h * kernel[k * subsamples - n + reach]
 
 
+@nb.njit(parallel=True, cache=True)
+def _side_kernel(ends, ends_extra, points, normals, wall_normal, weight, path, gain):
+    n_e, n_m = path.shape
+    for e in nb.prange(n_e):
+        ex, ey, ez = ends[e, 0], ends[e, 1], ends[e, 2]
+        for m in range(n_m):
+            dx, dy, dz = points[m, 0] - ex, points[m, 1] - ey, points[m, 2] - ez
+            r = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
+            cos_wall = (dx * wall_normal[0] + dy * wall_normal[1] + dz * wall_normal[2]) / r
+            cos_obj = -(dx * normals[m, 0] + dy * normals[m, 1] + dz * normals[m, 2]) / r
+            path[e, m] = r + ends_extra[e]
+            gain[e, m] = cos_wall * cos_obj / (r * r) * weight[m] if (cos_wall > 0 and cos_obj > 0) else 0.0
+
+
 def _side_terms(ends, ends_extra, points, normals, wall_normal, weight, vis):
     """Path (|end − s| + extra) and cosine / fall-off factor for every (wall point, sample) pair."""
-    diff = points[None, :, :] - ends[:, None, :]                 # end → s
-    r = np.linalg.norm(diff, axis=2)
-    r = np.maximum(r, 1e-12)
-    cos_wall = (diff @ wall_normal) / r
-    cos_obj = -np.einsum("emk,mk->em", diff, normals) / r         # at s, towards the wall point
-    g = np.where((cos_wall > 0) & (cos_obj > 0), cos_wall * cos_obj / (r * r), 0.0) * weight[None, :]
+    path = np.empty((len(ends), len(points)))
+    gain = np.empty((len(ends), len(points)))
+    _side_kernel(np.ascontiguousarray(ends, dtype=np.float64), np.ascontiguousarray(ends_extra, dtype=np.float64),
+                 np.ascontiguousarray(points), np.ascontiguousarray(normals), np.asarray(wall_normal, np.float64),
+                 np.ascontiguousarray(weight, dtype=np.float64), path, gain)
     if vis is not None:
-        g = g * vis
-    return r + ends_extra[:, None], g
+        gain *= vis
+    return path, gain
 
 
 def render_expected(setup: Setup, scene: Scene, *, time_offsets_s=None, laser_spots=None,
