@@ -76,6 +76,24 @@ def _run_simulate(args) -> int:
     return 0
 
 
+# --- gui (Qt is loaded only when the command runs) -------------------------------------------------------
+
+def _add_gui(sub) -> None:
+    from ui.cli import add_arguments
+
+    p = sub.add_parser("gui", help="the bench window: devices, protocol, live streak image and reconstruction",
+                       description="Open the bench window (PySide6 + pyqtgraph); with --sim it connects to the "
+                                   "simulated rig at start. See docs/gui.md.")
+    add_arguments(p)
+    p.set_defaults(func=_run_gui)
+
+
+def _run_gui(args) -> int:
+    from ui.cli import run
+
+    return run(args)
+
+
 # --- wiring ------------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_reconstruct.add_arguments(rec)
     rec.set_defaults(func=cli_reconstruct.run)
     cli_scan.register(sub)
+    _add_gui(sub)
     cli_demo.register(sub)
     cli_devices.register(sub)
     return parser

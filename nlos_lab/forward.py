@@ -61,7 +61,7 @@ def response_kernel(time_bin_s: float, sigma_s: float, subsamples: int = SUBSAMP
     return kernel.astype(np.float64), reach
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, nogil=True)
 def _seg_seg_dist2(p0, p1, q0, q1):
     """Squared distance between segments p0-p1 and q0-q1 (3-vectors as tuples of arrays)."""
     d1x, d1y, d1z = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
@@ -98,7 +98,7 @@ def _seg_seg_dist2(p0, p1, q0, q1):
     return dx * dx + dy * dy + dz * dz
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def _visibility(ends, points, part, capsules):
     """vis[e, m]: the segment from wall point ends[e] to sample m misses every other capsule."""
     n_e, n_m, n_q = ends.shape[0], points.shape[0], capsules.shape[0]
@@ -115,7 +115,7 @@ def _visibility(ends, points, part, capsules):
     return vis
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def _render(path_a, gain_a, path_b, gain_b, offsets_s, time_start_s, time_bin_s, n_bins,
             kernel, reach, subsamples, out):
     """out[i, j, :] += Σ_m gain_a[i, m]·gain_b[j, m] spread at t = (path_a[i,m] + path_b[j,m])/c + offset_i.
@@ -164,7 +164,7 @@ def _render(path_a, gain_a, path_b, gain_b, offsets_s, time_start_s, time_bin_s,
                 out[i, j, k] += h * kernel[k * subsamples - n + reach]
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, nogil=True)
 def _side_kernel(ends, ends_extra, points, normals, wall_normal, weight, path, gain):
     n_e, n_m = path.shape
     for e in nb.prange(n_e):

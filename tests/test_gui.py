@@ -1,0 +1,299 @@
+"""The bench window, offscreen (pytest-qt): scans started from the GUI on the simulated rig (real drivers on
+simulated devices), pause/resume/abort, faults and errors shown in the window, the scan file afterwards."""
+
+import numpy as np
+import pytest
+
+from nlos_lab.scanfile import read_scan
+from ui.app import make_window
+
+pytest.importorskip("pytestqt")
+
+TINY = """
+name = "tiny"
+[scan]
+pattern = "lines"
+positions = {n}
+lines = 2
+[camera]
+time_range_s = 1e-9
+[calibration]
+max_retakes = 2
+[output]
+path = "tiny.h5"
+[simulation]
+scene = "patch"
+"""
+
+WAIT_MS = 30_000
+
+
+@pytest.fixture()
+def window(qtbot, tmp_path):
+    win = make_window(output_dir=tmp_path, refresh_ms=40)
+    qtbot.addWidget(win)
+    win.show()
+    yield win
+    win.close()
+
+
+def protocol_file(tmp_path, n=6, name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(TINY.format(n=n))
+    return path
+
+
+def connect_sim(qtbot, win, seed=3):
+    win.devices.seed.setValue(seed)
+    win.devices.connect_btn.click()
+    qtbot.waitUntil(lambda: win.session.is_connected and not win.session.device_busy, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: win.devices.galvo_light.state == "ok" and "no faults" in win.devices.galvo_text.text(),
+                    timeout=WAIT_MS)
+
+
+def ready(qtbot, win, tmp_path, n=6, settle_ms=0):
+    connect_sim(qtbot, win)
+    assert win.load_protocol(str(protocol_file(tmp_path, n)))
+    win.run_panel.settle.setValue(settle_ms)
+    qtbot.waitUntil(win.run_panel.start_btn.isEnabled, timeout=WAIT_MS)
+
+
+def no_traceback(win):
+    text = win.banner.plain_text() + win.log.toPlainText()
+    assert "Traceback" not in text and 'File "' not in text
+
+
+def test_a_scan_started_from_the_window_completes_and_every_view_updates(qtbot, window, tmp_path):
+    ready(qtbot, window, tmp_path, n=6)
+    assert "GD2" in window.devices.galvo_text.text() and "SC-1" in window.devices.camera_text.text()
+    window.run_panel.start_btn.click()
+    qtbot.waitUntil(lambda: window.last_outcome is not None, timeout=WAIT_MS)
+    out = window.last_outcome
+    assert out.state == "done" and out.acquired == 6
+    # the views: streak image drawn (P, T), one calibration point per accepted position, the live reconstruction
+    qtbot.waitUntil(lambda: window.recon.renders > 0 and "6 positions" in window.recon.summary.text(),
+                    timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: window.calibration.count("accepted") == 6, timeout=WAIT_MS)
+    assert window.streak.renders > 0 and window.streak.image_item.image.shape == (672, 512)
+    assert window.streak.spot_marker.isVisible()
+    for name in ("filtered", "confidence", "depth"):
+        assert window.recon.items[name].image is not None
+    assert window.run_panel.progress.value() == 6 and window.run_panel.progress.maximum() == 6
+    assert window.banner.isVisible() and window.banner.title_is("Scan complete")
+    qtbot.waitUntil(lambda: "scan complete" in window.log.toPlainText(), timeout=WAIT_MS)
+    # the file is a valid, complete scan whose calibration matches what the window plotted
+    scan = read_scan(tmp_path / "tiny.h5")
+    assert scan.acquired.all() and scan.images.shape == (6, 672, 512)
+    plotted = sorted(window.calibration.points["accepted"])
+    np.testing.assert_allclose([p[1] for p in plotted], scan.jitter_s * 1e12, atol=1e-9)
+    np.testing.assert_allclose([p[2] for p in plotted], scan.power, atol=1e-12)
+    # a second scan never overwrites the first: the window proposes a new file name
+    assert window.run_panel.out_path.text() == str(tmp_path / "tiny-1.h5")
+
+
+def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtbot, window, tmp_path):
+    ready(qtbot, window, tmp_path, n=8, settle_ms=60)
+    rp = window.run_panel
+    rp.start_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "running", timeout=WAIT_MS)
+    rp.pause_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "paused", timeout=WAIT_MS)
+    assert rp.resume_btn.isEnabled() and not rp.pause_btn.isEnabled() and rp.abort_btn.isEnabled()
+    assert window.banner.title_is("Scan paused")
+    at_pause = window.calibration.count("accepted")
+    qtbot.wait(300)                       # paused: nothing is acquired meanwhile
+    assert window.calibration.count("accepted") == at_pause < 8
+    rp.resume_btn.click()
+    qtbot.waitUntil(lambda: window._done >= at_pause + 2, timeout=WAIT_MS)
+    rp.pause_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "paused", timeout=WAIT_MS)
+    rp.abort_btn.click()
+    qtbot.waitUntil(lambda: window.last_outcome is not None, timeout=WAIT_MS)
+    out = window.last_outcome
+    assert out.state == "aborted" and at_pause + 2 <= out.acquired < 8
+    assert window.banner.title_is("Scan aborted") and "--resume" in window.banner.plain_text()
+    assert not rp.abort_btn.isEnabled() and not rp.pause_btn.isEnabled()
+    qtbot.waitUntil(rp.start_btn.isEnabled, timeout=WAIT_MS)   # once the status read after the scan is done
+    scan = read_scan(tmp_path / "tiny.h5")
+    assert scan.acquired.tolist() == [True] * out.acquired + [False] * (8 - out.acquired)
+    qtbot.waitUntil(lambda: window.calibration.count("accepted") == out.acquired, timeout=WAIT_MS)
+    kinds = "\n".join(window.log.toPlainText().splitlines())
+    assert "[paused]" in kinds and "[resumed]" in kinds and "[aborted]" in kinds
+
+
+def test_a_device_fault_mid_scan_pauses_with_the_reason_and_resume_finishes(qtbot, window, tmp_path):
+    """The galvo's x servo sticks while the scan is paused: the retakes fail, the scan pauses itself and the
+    window says why and what to do; with the servo free again, Resume finishes a complete file."""
+    ready(qtbot, window, tmp_path, n=6, settle_ms=30)
+    rp = window.run_panel
+    rp.start_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "running", timeout=WAIT_MS)
+    rp.pause_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "paused", timeout=WAIT_MS)
+    window.sim_actions[1].trigger()       # stick the x servo
+    rp.resume_btn.click()
+    qtbot.waitUntil(lambda: rp.state == "paused" and "ServoFaultError" in rp.state_label.text(), timeout=WAIT_MS)
+    assert window.banner.level == "error" and "Fix the cause" in window.banner.plain_text()
+    assert window.devices.galvo_light.state in ("fault", "warn")
+    qtbot.waitUntil(lambda: "[fault]" in window.log.toPlainText(), timeout=WAIT_MS)
+    no_traceback(window)
+    window.sim_actions[2].trigger()       # free the servos
+    rp.resume_btn.click()
+    qtbot.waitUntil(lambda: window.last_outcome is not None, timeout=WAIT_MS)
+    assert window.last_outcome.state == "done"
+    assert read_scan(tmp_path / "tiny.h5").acquired.all()
+
+
+def test_an_invalid_protocol_file_is_shown_in_the_window_without_a_traceback(qtbot, window, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.format(n=4).replace("time_range_s = 1e-9", "time_range_s = 1e-9\ncolour = 'red'"))
+    assert not window.load_protocol(str(bad))
+    assert window.banner.isVisible() and window.banner.level == "error"
+    text = window.banner.plain_text()
+    assert "unknown key 'colour'" in text and "What to do" in text and "docs/protocols.md" in text
+    assert window.protocol is None and not window.run_panel.start_btn.isEnabled()
+    assert not window.load_protocol(str(tmp_path / "missing.toml"))
+    assert "does not exist" in window.banner.plain_text()
+    no_traceback(window)
+
+
+def test_a_missing_device_is_shown_in_the_window(qtbot, window, tmp_path):
+    d = window.devices
+    d.real_radio.setChecked(True)
+    d.galvo_port.setText(str(tmp_path / "no-such-port"))
+    d.camera_addr.setText("1209:5c01")
+    d.connect_btn.click()
+    qtbot.waitUntil(lambda: window.banner.isVisible() and not window.session.device_busy, timeout=WAIT_MS)
+    text = window.banner.plain_text()
+    assert "Connect failed" in text and "no-such-port" in text and "plugged in" in text
+    assert not window.session.is_connected and d.connect_btn.isEnabled() and d.galvo_light.state == "off"
+    no_traceback(window)
+
+
+def test_dry_run_from_the_protocol_panel(qtbot, window, tmp_path):
+    ready(qtbot, window, tmp_path, n=4)
+    window.protocol_panel.dry_btn.click()
+    qtbot.waitUntil(lambda: "dry run passed" in window.protocol_panel.dry_result.text(), timeout=WAIT_MS)
+    far = tmp_path / "far.toml"
+    far.write_text('name = "far"\n[scan]\npattern = "explicit"\nspots_m = [[0.0, 0.05], [0.124, 0.199]]\n')
+    assert window.load_protocol(str(far))
+    window.session.bench.galvo.set_limits(-6000, 6000)
+    qtbot.waitUntil(lambda: window.protocol_panel.dry_btn.isEnabled(), timeout=WAIT_MS)
+    window.protocol_panel.dry_btn.click()
+    qtbot.waitUntil(lambda: "problems" in window.protocol_panel.dry_result.text(), timeout=WAIT_MS)
+    assert "position 1" in window.protocol_panel.dry_result.text()
+
+
+def test_closing_the_window_mid_scan_keeps_the_recorded_positions(qtbot, tmp_path):
+    win = make_window(output_dir=tmp_path, refresh_ms=40)
+    win.show()
+    ready(qtbot, win, tmp_path, n=8, settle_ms=60)
+    win.run_panel.start_btn.click()
+    qtbot.waitUntil(lambda: win._done >= 1, timeout=WAIT_MS)
+    win.close()                           # aborts between positions, waits for the scan thread, closes devices
+    assert not win.session.scan_running and win.session.bench is None
+    scan = read_scan(tmp_path / "tiny.h5")
+    n = int(scan.acquired.sum())
+    assert 1 <= n and scan.acquired.tolist() == [True] * n + [False] * (8 - n)
+
+
+def test_an_output_folder_that_does_not_exist_is_refused_before_anything_moves(qtbot, window, tmp_path):
+    ready(qtbot, window, tmp_path, n=4)
+    moves = window.session.bench.sim_galvo.moves
+    window.run_panel.out_path.setText(str(tmp_path / "no-such-folder" / "scan.h5"))
+    window.run_panel.start_btn.click()
+    qtbot.waitUntil(lambda: window.banner.level == "error", timeout=WAIT_MS)
+    assert "does not exist" in window.banner.plain_text()
+    assert not window.session.scan_running and window.session.bench.sim_galvo.moves == moves
+    no_traceback(window)
+
+
+def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_path):
+    import argparse
+
+    from ui.cli import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--sim", "--scene", "letters-iti", "--seed", "4", "--protocol", "preview"])
+    assert args.sim and args.scene == "letters-iti" and args.seed == 4
+    win = make_window(sim=args.sim, scene=args.scene, seed=args.seed, protocol=args.protocol, output_dir=tmp_path)
+    qtbot.addWidget(win)
+    qtbot.waitUntil(lambda: win.session.is_connected and not win.session.device_busy, timeout=WAIT_MS)
+    assert "letters-iti" in win.devices.notes.text() and win.protocol.name == "preview"
+    qtbot.waitUntil(win.run_panel.start_btn.isEnabled, timeout=WAIT_MS)
+    win.close()
+
+
+def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
+    """``ui.app.main`` in its own process (its own QApplication): on the simulated rig, closed after 1.5 s."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = ("import sys\n"
+            "from PySide6 import QtCore, QtWidgets\n"
+            "from ui.app import main\n"
+            "app = QtWidgets.QApplication([])\n"
+            "QtCore.QTimer.singleShot(1500, lambda: [w.close() for w in app.topLevelWidgets()])\n"
+            "sys.exit(main(sim=True))\n")
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen", "PYTHONPATH": str(root)}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+
+
+def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, window, tmp_path, monkeypatch):
+    """The "real devices" path: the GD-2 driver on the rig's pseudo-terminal, the SC-1 driver through the
+    camera bridge named by $NLOS_SC1_SIM (as `nlos-lab sim-devices` serves them), the bench geometry from a
+    scan file of the same bench; then a dry run of a protocol on it."""
+    from nlos_lab.scanfile import write_scan
+    from nlos_lab.scenes import make_scene
+    from nlos_lab.simulate import simulate_scan
+    from sim_devices.run_rig import start_rig
+    from sim_devices.usb_bridge import ENV_VAR
+
+    geometry = tmp_path / "bench.h5"
+    write_scan(geometry, simulate_scan(make_scene("patch"), n_positions=2, seed=0))
+    rig = start_rig("patch")
+    try:
+        monkeypatch.setenv(ENV_VAR, rig.camera_address)
+        d = window.devices
+        d.real_radio.setChecked(True)
+        d.galvo_port.setText(rig.galvo_pty)
+        d.camera_addr.setText(rig.camera_usb_id)
+        d.geometry_file.setText(str(geometry))
+        d.connect_btn.click()
+        qtbot.waitUntil(lambda: window.session.is_connected and not window.session.device_busy, timeout=WAIT_MS)
+        assert window.session.info.mode == "real" and "bench geometry from" in d.notes.text()
+        assert "SC-1" in d.camera_text.text() and "GD2" in d.galvo_text.text()
+        assert window.load_protocol(str(protocol_file(tmp_path, n=4)))
+        qtbot.waitUntil(window.protocol_panel.dry_btn.isEnabled, timeout=WAIT_MS)
+        window.protocol_panel.dry_btn.click()
+        qtbot.waitUntil(lambda: "dry run passed" in window.protocol_panel.dry_result.text(), timeout=WAIT_MS)
+        d.disconnect_btn.click()
+        qtbot.waitUntil(lambda: not window.session.is_connected and not window.session.device_busy,
+                        timeout=WAIT_MS)
+        assert d.galvo_light.state == "off"
+    finally:
+        rig.stop()
+
+
+def test_the_gui_command_without_a_display_says_what_to_do(monkeypatch):
+    import argparse
+    import sys
+
+    from nlos_lab.errors import NlosLabError
+    from ui.cli import add_arguments, run
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is for Linux")
+    for name in ("QT_QPA_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with pytest.raises(NlosLabError, match="QT_QPA_PLATFORM=offscreen"):
+        run(parser.parse_args(["--sim"]))

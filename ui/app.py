@@ -1,0 +1,34 @@
+"""Start the bench window: ``main(argv=None, sim=False) -> int`` (the exit status of the Qt event loop)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def make_window(*, sim: bool = False, scene: str = "patch", seed: int = 0, protocol: str | None = None,
+                output_dir: Path | None = None, refresh_ms: int = 100):
+    """Build the window (a QApplication must exist); with ``sim`` it starts connecting to the simulated rig."""
+    from ui.main_window import MainWindow
+
+    win = MainWindow(refresh_ms=refresh_ms, output_dir=output_dir)
+    if protocol:
+        win.load_protocol(protocol)
+    if sim:
+        win.devices.scene.setCurrentText(scene)
+        win.devices.seed.setValue(seed)
+        win.connect_sim(scene, seed, False)
+    return win
+
+
+def main(argv: list[str] | None = None, sim: bool = False, *, scene: str = "patch", seed: int = 0,
+         protocol: str | None = None, output_dir: Path | None = None) -> int:
+    """Run the bench GUI until its window closes. ``argv`` goes to Qt (e.g. ``["-platform", "offscreen"]``)."""
+    from PySide6 import QtWidgets
+
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(
+        [sys.argv[0] if sys.argv else "nlos-lab", *(argv or [])])
+    app.setApplicationName("nlos-lab")
+    win = make_window(sim=sim, scene=scene, seed=seed, protocol=protocol, output_dir=output_dir)
+    win.show()
+    return int(app.exec())

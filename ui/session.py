@@ -1,0 +1,410 @@
+"""The bench session: devices, the scan and the live reconstruction, all off the GUI thread.
+
+:class:`BenchSession` is a QObject that lives in the GUI thread. Every operation that talks to a device,
+runs the scan or reconstructs runs on a worker thread (``threading``); results come back as Qt signals,
+which the window connects with ``Qt.QueuedConnection`` so that its slots run in the GUI thread. The GUI
+thread therefore never waits on acquisition or reconstruction.
+
+* device operations (connect, disconnect, status, dry run) run one at a time on a short-lived thread;
+* the scan runs :class:`nlos_lab.sequencer.ScanRunner` on its own thread (``stop_when_paused=False``:
+  a paused scan waits in its thread for :meth:`resume` or :meth:`abort`);
+* :class:`nlos_lab.live.LiveReconstruction` owns the reconstruction worker thread; its snapshots are
+  re-emitted as :attr:`BenchSession.snapshot`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from PySide6.QtCore import QObject, Signal
+
+from nlos_lab.errors import DeviceError, InvalidParameterError, ProtocolFileError, ScanFileError, SequencerError
+from nlos_lab.protocols import Protocol
+from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
+from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, dry_run
+from ui.errors import ErrorReport, describe_error
+
+SCENES = tuple(_SCENE_FACTORIES)
+BACKGROUND_NICE = 10
+
+
+def background_priority() -> None:
+    """Lower the calling worker thread's CPU priority (Linux: per-thread nice +10), so that the GUI thread
+    wins the CPU when both want it. Threads it starts (the live reconstruction, numba's OpenMP team, the
+    simulated devices' servers) inherit the lower priority. Elsewhere (where nice is per process) a no-op."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE))
+    except OSError:
+        pass
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What the devices panel shows about a connected bench."""
+
+    mode: str                  # "sim" | "real"
+    galvo_address: str
+    galvo_identity: str
+    camera_address: str
+    camera_identity: str
+    n_pixels: int
+    n_bins: int
+    scene: str = ""            # simulated rig only
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class DeviceStatus:
+    galvo_ok: bool
+    galvo_text: str
+    camera_ok: bool
+    camera_text: str
+
+
+@dataclass
+class ScanInfo:
+    """A scan that has started: what the views need to place images and spots."""
+
+    runner: ScanRunner
+    protocol: Protocol
+    out_path: Path
+    setup: object = None                 # the scan's Setup, once the runner has prepared it
+    calibration_spot: object = None
+    extra: dict = field(default_factory=dict)
+
+
+def _identity_text(dev) -> str:
+    ident = dev.identity
+    return f"{ident.model}, serial {ident.serial}, firmware {ident.firmware}"
+
+
+class BenchSession(QObject):
+    """Owns the bench, the scan thread and the live reconstruction; talks to the window by signals."""
+
+    connected = Signal(object)           # DeviceInfo
+    disconnected = Signal()
+    status_read = Signal(object)         # DeviceStatus
+    error = Signal(object)               # ErrorReport
+    dry_run_done = Signal(object)        # nlos_lab.sequencer.DryRunReport
+    busy_changed = Signal(bool)          # a device operation is running
+    scan_started = Signal(object)        # ScanInfo (setup filled in)
+    scan_event = Signal(object)          # ScanEvent
+    scan_finished = Signal(object)       # ScanOutcome, or None when the run crashed (error emitted first)
+    snapshot = Signal(object)            # nlos_lab.live.LiveSnapshot
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        self.bench: Bench | None = None
+        self.info: DeviceInfo | None = None
+        self.seed = 0
+        self.scan: ScanInfo | None = None
+        self.live = None
+        self.live_params = None
+        self.live_min_interval_s = 0.5
+        self._device_thread: threading.Thread | None = None
+        self._scan_thread: threading.Thread | None = None
+        # set in the GUI thread when work starts, cleared by the worker just before its last signal, so
+        # the slots of that signal already see the session idle
+        self._device_active = False
+        self._scan_active = False
+
+    # state ----------------------------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self.bench is not None
+
+    @property
+    def device_busy(self) -> bool:
+        return self._device_active
+
+    @property
+    def scan_running(self) -> bool:
+        return self._scan_active
+
+    def _device_task(self, title: str, fn) -> bool:
+        """Run ``fn`` on a device thread; its exceptions become :attr:`error` reports. False if busy."""
+        if self.device_busy:
+            self.error.emit(ErrorReport(title, "another device operation is still running",
+                                        "Wait for it to finish, then try again."))
+            return False
+
+        def work():
+            background_priority()
+            try:
+                fn()
+            except BaseException as err:  # noqa: BLE001 - shown in the window, never raised into Qt
+                self.error.emit(describe_error(err, title))
+            finally:
+                self._device_active = False
+                self.busy_changed.emit(False)
+
+        self._device_active = True
+        self.busy_changed.emit(True)
+        self._device_thread = threading.Thread(target=work, name=f"ui-{title}", daemon=True)
+        self._device_thread.start()
+        return True
+
+    def wait_idle(self, timeout_s: float = 30.0) -> None:
+        """Join the worker threads (used when the window closes)."""
+        for t in (self._device_thread, self._scan_thread):
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout_s)
+
+    # devices --------------------------------------------------------------------------------------------
+    def connect_sim(self, scene: str = "patch", seed: int = 0, realistic_timing: bool = False) -> bool:
+        """Start the simulated rig and open the real drivers on it."""
+        if scene not in SCENES:
+            self.error.emit(describe_error(InvalidParameterError(
+                f"unknown scene {scene!r}; choose one of {', '.join(SCENES)}"), "Connect failed"))
+            return False
+
+        def work():
+            from sim_devices.bench import open_sim_bench
+
+            bench = open_sim_bench(scene, seed=seed, realistic_timing=realistic_timing)
+            try:
+                bench.galvo.open()
+                bench.camera.open()
+                info = DeviceInfo("sim", f"{bench.galvo_pty} (simulated GD-2)", _identity_text(bench.galvo),
+                                  "pyusb backend (simulated SC-1)", _identity_text(bench.camera),
+                                  bench.camera.n_pixels, bench.camera.n_bins, scene=scene)
+            except BaseException:
+                bench.close()
+                raise
+            self._set_bench(bench, info, seed)
+
+        return self._device_task("Connect failed", work)
+
+    def connect_real(self, galvo_port: str, camera_address: str, geometry_scan: str = "") -> bool:
+        """Open the GD-2 on ``galvo_port`` and the SC-1 at ``camera_address`` ("VID:PID[:SERIAL]").
+
+        The bench geometry (origins, wall pixels, calibration spot, time origin) comes from
+        ``geometry_scan``, an earlier scan file of this bench; without one the paper's nominal bench is
+        assumed and the devices panel says so. With ``$NLOS_SC1_SIM=HOST:PORT`` set, the camera is the one
+        served by ``nlos-lab sim-devices`` (as for the other commands).
+        """
+        galvo_port, camera_address = galvo_port.strip(), camera_address.strip()
+        if not galvo_port or not camera_address:
+            missing = " and ".join(n for n, v in (("the galvo port", galvo_port), ("the camera VID:PID",
+                                                                                    camera_address)) if not v)
+            self.error.emit(describe_error(InvalidParameterError(f"a real bench needs {missing}"),
+                                           "Connect failed"))
+            return False
+
+        def work():
+            from drivers.gd2 import GD2Galvo
+            from drivers.sc1 import SC1Camera
+            from nlos_lab.geometry import default_setup
+            from nlos_lab.noise import default_calibration_spot
+            from sim_devices.usb_bridge import ENV_VAR, backend_from_env
+
+            galvo = GD2Galvo(galvo_port)
+            backend = backend_from_env()       # $NLOS_SC1_SIM: a camera served by `nlos-lab sim-devices`
+            camera = SC1Camera.from_address(camera_address, backend=backend)
+            notes = [f"camera reached through {ENV_VAR}={os.environ[ENV_VAR]}"] if backend is not None else []
+            try:
+                galvo.open()
+                camera.open()
+                if geometry_scan:
+                    geometry, spot, origin = _geometry_from_scan(geometry_scan)
+                    notes.append(f"bench geometry from {geometry_scan}")
+                else:
+                    geometry = default_setup(n_pixels=camera.n_pixels, n_bins=camera.n_bins)
+                    spot = default_calibration_spot(geometry, counts=1.0)
+                    origin = geometry.time_start_s
+                    notes.append("no bench geometry file given: using the paper's nominal bench geometry")
+                bench = Bench(galvo, camera, geometry, origin, spot)
+                if backend is not None:
+                    bench.close_hooks.append(backend.close)
+                info = DeviceInfo("real", galvo_port, _identity_text(galvo), camera_address,
+                                  _identity_text(camera), camera.n_pixels, camera.n_bins, notes=tuple(notes))
+            except BaseException:
+                for dev in (galvo, camera):
+                    try:
+                        dev.close()
+                    except DeviceError:
+                        pass
+                if backend is not None:
+                    backend.close()
+                raise
+            self._set_bench(bench, info, 0)
+
+        return self._device_task("Connect failed", work)
+
+    def _set_bench(self, bench: Bench, info: DeviceInfo, seed: int) -> None:
+        self.bench, self.info, self.seed = bench, info, seed
+        self.connected.emit(info)
+        self._read_status(bench)
+
+    def disconnect_bench(self) -> bool:
+        if self.scan_running:
+            self.error.emit(ErrorReport("Disconnect refused", "a scan is running",
+                                        "Abort the scan (recorded positions stay in the file), then disconnect."))
+            return False
+        bench = self.bench
+        if bench is None:
+            return False
+
+        def work():
+            self.bench, self.info = None, None
+            try:
+                bench.close()
+            finally:
+                self.disconnected.emit()
+
+        return self._device_task("Disconnect failed", work)
+
+    def refresh_status(self) -> bool:
+        if self.bench is None or self.scan_running:
+            return False
+        bench = self.bench
+        return self._device_task("Status read failed", lambda: self._read_status(bench))
+
+    def _read_status(self, bench: Bench) -> None:
+        try:
+            g = bench.galvo.status()
+            galvo_ok = g.ok
+            galvo_text = ("armed" if g.armed else "disarmed") + (
+                f"; faults: {', '.join(g.faults)}" if g.faults else "; no faults")
+        except DeviceError as err:
+            galvo_ok, galvo_text = False, f"{type(err).__name__}: {err}"
+        try:
+            c = bench.camera.status()
+            camera_ok = c.state != "error" and c.last_error == 0
+            camera_text = f"{c.state}, {c.temperature_c:.1f} °C" + (
+                f"; last error: {c.last_error_text}" if c.last_error else "; no errors")
+        except DeviceError as err:
+            camera_ok, camera_text = False, f"{type(err).__name__}: {err}"
+        self.status_read.emit(DeviceStatus(galvo_ok, galvo_text, camera_ok, camera_text))
+
+    def dry_run(self, protocol: Protocol) -> bool:
+        if self.bench is None:
+            self.error.emit(ErrorReport("Dry run needs devices", "no bench is connected",
+                                        "Connect the simulated rig or the real devices first."))
+            return False
+        bench = self.bench
+        return self._device_task("Dry run failed", lambda: self.dry_run_done.emit(dry_run(protocol, bench)))
+
+    # the scan -------------------------------------------------------------------------------------------
+    def start_scan(self, protocol: Protocol, out_path, *, settle_s: float = 0.0, live: bool = True) -> bool:
+        """Start ``protocol`` into the new file ``out_path`` on the scan thread."""
+        out_path = Path(out_path)
+        title = "Scan not started"
+        try:
+            if self.bench is None:
+                raise SequencerError("no bench is connected: connect the simulated rig or the real devices first")
+            if self.scan_running:
+                raise SequencerError("a scan is already running")
+            if self.device_busy:
+                raise SequencerError("a device operation is still running; wait for it to finish")
+            if out_path.exists():
+                raise ScanFileError(f"{out_path} already exists; the GUI never overwrites a scan (pick another "
+                                    "output file, or finish a partial scan with nlos-lab scan --resume)")
+            if not out_path.parent.is_dir():
+                raise ScanFileError(f"the output folder {out_path.parent} does not exist")
+            if not settle_s >= 0:
+                raise InvalidParameterError(f"settle time must be >= 0 s, got {settle_s!r}")
+            attrs = {"simulation_seed": self.seed} if self.info is not None and self.info.mode == "sim" else {}
+            runner = ScanRunner(protocol, self.bench, out_path, on_event=None, stop_when_paused=False,
+                                settle_s=settle_s, file_attrs=attrs)
+        except BaseException as err:  # noqa: BLE001 - shown in the window
+            self.error.emit(describe_error(err, title))
+            return False
+        info = ScanInfo(runner, protocol, out_path, calibration_spot=self.bench.calibration_spot)
+        runner.on_event = lambda ev: self._on_scan_event(info, ev, live)
+        self.scan = info
+        self._scan_active = True
+        self._scan_thread = threading.Thread(target=self._run_scan, args=(info,), name="ui-scan", daemon=True)
+        self._scan_thread.start()
+        return True
+
+    def _run_scan(self, info: ScanInfo) -> None:
+        """The scan thread: run, then finish the live reconstruction, then report."""
+        outcome: ScanOutcome | None = None
+        background_priority()
+        try:
+            outcome = info.runner.run()
+        except BaseException as err:  # noqa: BLE001 - a bug in the run; the file is closed by the runner
+            self.error.emit(describe_error(err, "Scan stopped", data_note=(
+                f"Positions recorded so far are safe in {info.out_path}.")))
+        finally:
+            live, self.live = self.live, None
+            if live is not None:
+                live.close()
+                if live.error is not None:
+                    self.error.emit(describe_error(live.error, "Live reconstruction failed",
+                                                   data_note="The scan file is not affected."))
+            self._scan_active = False
+            self.scan_finished.emit(outcome)
+
+    def _on_scan_event(self, info: ScanInfo, ev: ScanEvent, live: bool) -> None:
+        """Called on the scan thread for every event of the runner."""
+        if ev.kind == "started":
+            info.setup = info.runner.setup
+            if live:
+                self._start_live(info)
+            self.scan_started.emit(info)
+        elif ev.kind == "accepted" and self.live is not None:
+            try:
+                self.live.submit(ev.position, info.runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
+            except BaseException as err:  # noqa: BLE001 - the scan goes on without the live view
+                self.error.emit(describe_error(err, "Live reconstruction stopped",
+                                               data_note="The scan goes on; its file is not affected."))
+                self.live = None
+        self.scan_event.emit(ev)
+
+    def _start_live(self, info: ScanInfo) -> None:
+        from nlos_lab.live import LiveReconstruction
+
+        setup = info.setup
+        try:
+            self.live = LiveReconstruction(setup, usable_pixels=info.calibration_spot.pixel_mask(setup.n_pixels),
+                                           params=self.live_params, on_snapshot=self.snapshot.emit,
+                                           min_interval_s=self.live_min_interval_s)
+        except BaseException as err:  # noqa: BLE001 - the scan goes on without the live view
+            self.live = None
+            self.error.emit(describe_error(err, "Live reconstruction unavailable",
+                                           data_note="The scan goes on; its file is not affected."))
+
+    def pause(self) -> None:
+        if self.scan is not None and self.scan_running:
+            self.scan.runner.pause("paused by the operator")
+
+    def resume(self) -> None:
+        if self.scan is not None and self.scan_running:
+            self.scan.runner.resume()
+
+    def abort(self) -> None:
+        if self.scan is not None and self.scan_running:
+            self.scan.runner.abort()
+
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """Abort a running scan, wait for the threads and close the bench (the window is closing)."""
+        self.abort()
+        self.wait_idle(timeout_s)
+        if self.bench is not None:
+            bench, self.bench = self.bench, None
+            bench.close()
+
+
+def _geometry_from_scan(path: str):
+    """Geometry, calibration spot and time origin of the bench that recorded the scan file ``path``."""
+    from nlos_lab.protocols import parse_protocol
+    from nlos_lab.scanfile import read_scan
+
+    scan = read_scan(path)
+    if scan.calibration_spot is None:
+        raise ScanFileError(f"{path} holds no calibration spot; pick a scan recorded on this bench")
+    delay = 0.0
+    try:  # the trigger delay the file was recorded with (files written by `nlos-lab simulate` store none)
+        delay = parse_protocol(scan.protocol, origin=f"{path} (stored protocol)").camera.trigger_delay_s
+    except ProtocolFileError:
+        pass
+    return scan.setup, scan.calibration_spot, scan.setup.time_start_s - delay
