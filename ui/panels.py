@@ -117,6 +117,7 @@ class DevicesPanel(QtWidgets.QWidget):
 
     def set_connected(self, info: DeviceInfo | None) -> None:
         connected = info is not None
+        self._connected = connected
         self.connect_btn.setEnabled(not connected)
         self.disconnect_btn.setEnabled(connected)
         self.refresh_btn.setEnabled(connected)
@@ -148,6 +149,8 @@ class DevicesPanel(QtWidgets.QWidget):
         self.refresh_btn.setEnabled(not busy and connected)
 
     def set_status(self, st: DeviceStatus) -> None:
+        if not getattr(self, "_connected", False):
+            return          # a status read that finished after the devices were disconnected: stale
         self.galvo_light.set_state("ok" if st.galvo_ok else "fault")
         self.camera_light.set_state("ok" if st.camera_ok else "fault")
         self.galvo_text.setText(f"galvo: {self._identity['galvo']}\n{st.galvo_text}")
