@@ -26,7 +26,10 @@ def register(sub) -> None:
                     "files there).")
     p.add_argument("--out", type=Path, default=Path("demo-out"), help="folder for the results (default demo-out)")
     p.add_argument("--protocol", default="paper-60",
-                   help="protocol to run (default paper-60: 60 positions, the mannequin); 'preview' is quicker")
+                   help="protocol to run (default paper-60: the paper's 60 positions); 'preview' is quicker")
+    p.add_argument("--scene", default="letters-iti",
+                   help="hidden scene of the simulated rig (default letters-iti: I, T, I at 22, 24, 26 cm, the paper's "
+                        "depth test; mannequin, patch, plane or an .obj/.ply path)")
     p.add_argument("--preset", default="balanced", help="final reconstruction preset: fast, balanced or fine")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig's noise (default 0)")
     p.set_defaults(func=run)
@@ -34,7 +37,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from nlos_lab.live import LiveReconstruction
-    from nlos_lab.png import colourise, write_png
+    from nlos_lab.png import depth_picture, write_png
     from nlos_lab.progress import ProgressBar
     from nlos_lab.protocols import load_protocol
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
@@ -54,7 +57,7 @@ def run(args) -> int:
     ply_path, png_path = out / "demo-points.ply", out / "demo-depth.png"
     for old in (scan_path, recon_path, ply_path, png_path):
         old.unlink(missing_ok=True)
-    scene = protocol.scene or "patch"
+    scene = args.scene
     print(f"demo: protocol {protocol.name} ({protocol.n_positions} positions), hidden scene {scene}", file=sys.stderr)
     t0 = time.perf_counter()
     bar = ProgressBar("scan + live reconstruction", protocol.n_positions, unit="positions")
@@ -90,14 +93,16 @@ def run(args) -> int:
     write_reconstruction(recon_path, recon)
     write_ply(ply_path, recon.surface.points, recon.surface.confidence)
     depth = recon.depth_map
-    # the depth map (u right, v up) as an image: rows from the top, nearest the wall dark
-    write_png(png_path, colourise(np.flipud(depth.T)), scale=max(1, 320 // max(depth.shape)))
+    # the surface as seen from the wall (x right, y up), coloured by depth: nearest the wall darkest
+    picture, _, _ = depth_picture(recon.points, pixel_m=float(min(recon.grid.voxel_size)))
+    write_png(png_path, picture, scale=max(1, 320 // max(picture.shape[:2])))
     finite = depth[np.isfinite(depth)]
     print(f"scan: {scan_path} ({outcome.acquired} positions, {t_scan:.1f} s)")
     print(f"reconstruction: {recon_path} (grid {recon.grid.shape}, {recon.timings['total_s']:.1f} s)")
     print(f"points: {ply_path} ({len(recon.points)} surface points)")
     if finite.size:
-        print(f"depth map: {png_path} (depth {finite.min() * 100:.1f}–{finite.max() * 100:.1f} cm from the wall)")
+        print(f"depth map: {png_path} (seen from the wall, x right, y up; colour from dark blue at "
+              f"{finite.min() * 100:.1f} cm to yellow at {finite.max() * 100:.1f} cm from the wall)")
     else:
         print(f"depth map: {png_path} (no surface above the confidence threshold)")
     return 0

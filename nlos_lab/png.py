@@ -47,3 +47,24 @@ def write_png(path, rgb: np.ndarray, scale: int = 1) -> Path:
     path = Path(path)
     path.write_bytes(png)
     return path
+
+
+def depth_picture(points: np.ndarray, pixel_m: float, margin_px: int = 2) -> tuple[np.ndarray, float, float]:
+    """A picture of surface points as seen from the wall: x to the right, y up, colour = depth z (m).
+
+    Each point fills the pixel it falls in (the nearest point to the wall wins); returns the RGB image and
+    the depth range of the colour ramp.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return np.full((8, 8, 3), NAN_RGB, dtype=np.uint8), float("nan"), float("nan")
+    lo = pts[:, :2].min(axis=0) - margin_px * pixel_m
+    ij = np.floor((pts[:, :2] - lo) / pixel_m).astype(int)
+    w, h = ij.max(axis=0) + 1 + margin_px
+    depth = np.full((h, w), np.nan)
+    for (i, j), z in zip(ij, pts[:, 2], strict=True):
+        row = h - 1 - j                        # y up
+        if not depth[row, i] <= z:
+            depth[row, i] = z
+    zmin, zmax = float(pts[:, 2].min()), float(pts[:, 2].max())
+    return colourise(depth, zmin, zmax), zmin, zmax
