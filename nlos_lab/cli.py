@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_simulate(sub)
-    from nlos_lab import cli_demo, cli_devices, cli_scan
+    from nlos_lab import cli_convert, cli_demo, cli_devices, cli_scan
     from nlos_lab.reconstruct import cli as cli_reconstruct
 
     rec = sub.add_parser("reconstruct", help="reconstruct a scan file: backprojection, filter, confidence, surfaces",
@@ -117,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_gui(sub)
     cli_demo.register(sub)
     cli_devices.register(sub)
+    cli_convert.register(sub)
     return parser
 
 

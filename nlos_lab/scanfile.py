@@ -28,7 +28,7 @@ from nlos_lab.errors import (
     ScanFileError,
 )
 from nlos_lab.geometry import DEFAULT_FWHM_S, Setup, TimeWindow
-from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, Scan
+from nlos_lab.scan import EVENT_DTYPE, LAYOUTS, CalibrationSpot, GroundTruth, Scan
 
 FORMAT = "nlos-lab-scan"
 FORMAT_VERSION = 1
@@ -38,6 +38,7 @@ _UNITS = {
     "/geometry/laser_origin": "m",
     "/geometry/camera_origin": "m",
     "/geometry/wall_pixels": "m",
+    "/geometry/sensor_spots": "m",      # issue 8: paired layout
     "/geometry/laser_spots": "m",
     "/streak/images": "counts",
     "/streak/time_start": "s",
@@ -54,6 +55,16 @@ _REQUIRED = (
     "/geometry/wall_normal", "/streak/images", "/streak/time_start", "/streak/time_bin", "/streak/acquired",
     "/calibration/jitter", "/calibration/power", "/calibration/events",
 )
+
+
+def _check_layout(layout: str, setup: Setup) -> str:
+    """Issue 8: the layout is "product" or "paired"; a paired setup has one sensor spot per laser spot."""
+    if layout not in LAYOUTS:
+        raise ScanFileError(f"scan layout {layout!r} is unknown; allowed: {', '.join(LAYOUTS)}")
+    if layout == "paired" and setup.n_pixels != setup.n_positions:
+        raise ScanFileError(f"a paired scan needs one sensor spot per laser spot, got {setup.n_positions} "
+                            f"laser spots and {setup.n_pixels} sensor spots")
+    return layout
 
 
 def _str_attr(value) -> str:
@@ -77,8 +88,10 @@ class ScanWriter:
                dtype=np.uint16, calibration_spot: CalibrationSpot | None = None,
                background: np.ndarray | None = None, flat_field: np.ndarray | None = None,
                time_axis_s: np.ndarray | None = None, ground_truth: GroundTruth | None = None,
-               swmr: bool = True, overwrite: bool = False, attrs: dict | None = None) -> ScanWriter:
+               swmr: bool = True, overwrite: bool = False, attrs: dict | None = None,
+               layout: str = "product") -> ScanWriter:
         path = Path(path)
+        _check_layout(layout, setup)      # issue 8
         if path.exists() and not overwrite:
             raise ScanFileError(f"{path} already exists; refusing to overwrite a scan (remove it or pick --out)")
         lock = _writer_lock(path)
@@ -88,6 +101,11 @@ class ScanWriter:
             _release(lock, path)
             raise ScanFileError(f"cannot create scan file {path}: {err}") from err
         n, p, t = setup.n_positions, setup.n_pixels, setup.n_bins
+        # issue 8: a paired scan stores its sensor spots as /geometry/sensor_spots (no wall_pixels, so a reader
+        # that does not know the layout refuses the file instead of misreading it) and images (N, 1, T)
+        paired = layout == "paired"
+        if paired:
+            p = 1
         h5.attrs["format"] = FORMAT
         h5.attrs["format_version"] = FORMAT_VERSION
         h5.attrs["created"] = created
@@ -97,8 +115,8 @@ class ScanWriter:
             h5.attrs[key] = value
         geo = h5.create_group("geometry")
         for name, value in (("laser_origin", setup.laser_origin), ("camera_origin", setup.camera_origin),
-                            ("wall_pixels", setup.wall_pixels), ("laser_spots", setup.laser_spots),
-                            ("wall_normal", setup.wall_normal)):
+                            ("sensor_spots" if paired else "wall_pixels", setup.wall_pixels),
+                            ("laser_spots", setup.laser_spots), ("wall_normal", setup.wall_normal)):
             ds = geo.create_dataset(name, data=np.asarray(value, dtype=np.float64))
             if f"/geometry/{name}" in _UNITS:
                 ds.attrs["units"] = "m"
@@ -110,6 +128,8 @@ class ScanWriter:
         st.create_dataset("time_bin", data=np.float64(setup.time_bin_s)).attrs["units"] = "s"
         st.create_dataset("acquired", data=np.zeros(n, dtype=bool))
         st.attrs["fwhm_s"] = float(setup.fwhm_s)
+        if paired:
+            st.attrs["layout"] = "paired"      # issue 8; absent means "product"
         if time_axis_s is not None:
             st.create_dataset("time_axis", data=np.asarray(time_axis_s, dtype=np.float64)).attrs["units"] = "s"
         cal = h5.create_group("calibration")
@@ -281,7 +301,8 @@ def write_scan(path, scan: Scan, *, overwrite: bool = False) -> Path:
                            software_version=scan.software_version, dtype=dtype,
                            calibration_spot=scan.calibration_spot, background=scan.background,
                            flat_field=scan.flat_field, time_axis_s=scan.time_axis_s,
-                           ground_truth=scan.ground_truth, swmr=False, overwrite=overwrite) as w:
+                           ground_truth=scan.ground_truth, swmr=False, overwrite=overwrite,
+                           layout=scan.layout) as w:
         for i in np.flatnonzero(scan.acquired):
             w.write_position(int(i), scan.images[i], jitter_s=scan.jitter_s[i], power=scan.power[i])
         w.add_events(scan.events)
@@ -353,16 +374,28 @@ def open_scan_file(path, swmr: bool = False) -> h5py.File:
 def read_scan(path, *, swmr: bool = False) -> Scan:
     """Read and validate a scan file; raises a specific ScanFileError subclass naming the item."""
     with open_scan_file(path, swmr=swmr) as h5:
+        # issue 8: /streak attr layout = "paired" stores the sensor spots as /geometry/sensor_spots (N, 3)
+        layout = _str_attr(h5["/streak"].attrs.get("layout", "product")) if "/streak" in h5 else "product"
+        if layout not in LAYOUTS:
+            raise MalformedItemError(f"/streak has layout={layout!r}; allowed: {', '.join(LAYOUTS)}")
+        pix_name = "sensor_spots" if layout == "paired" else "wall_pixels"
         for item in _REQUIRED:
-            _need(h5, item)
+            _need(h5, item.replace("wall_pixels", pix_name))
         g = {name: _finite(f"/geometry/{name}", _need(h5, f"/geometry/{name}")[()])
-             for name in ("laser_origin", "camera_origin", "wall_pixels", "laser_spots", "wall_normal")}
+             for name in ("laser_origin", "camera_origin", pix_name, "laser_spots", "wall_normal")}
+        g["wall_pixels"] = g.pop(pix_name)
         for name in ("laser_origin", "camera_origin", "wall_normal"):
             _finite(f"/geometry/{name}", g[name], (3,))
         for name in ("wall_pixels", "laser_spots"):
             if g[name].ndim != 2 or g[name].shape[1] != 3:
-                raise MalformedItemError(f"/geometry/{name} has shape {g[name].shape}, expected (n, 3)")
+                shown = pix_name if name == "wall_pixels" else name
+                raise MalformedItemError(f"/geometry/{shown} has shape {g[name].shape}, expected (n, 3)")
         n, p = len(g["laser_spots"]), len(g["wall_pixels"])
+        if layout == "paired":
+            if p != n:
+                raise MalformedItemError(f"/geometry/sensor_spots has {p} rows but /geometry/laser_spots has {n}: "
+                                         "a paired scan has one sensor spot per laser spot")
+            p = 1      # one transient per measurement
         images_ds = h5["/streak/images"]
         if images_ds.ndim != 3:
             raise MalformedItemError(f"/streak/images has shape {images_ds.shape}, expected (N, P, T)")
@@ -421,7 +454,7 @@ def read_scan(path, *, swmr: bool = False) -> Scan:
                     calibration_spot=spot, ground_truth=gt,
                     protocol=_str_attr(h5.attrs.get("protocol", "")),
                     created=_str_attr(h5.attrs.get("created", "")),
-                    software_version=_str_attr(h5.attrs.get("software_version", "")))
+                    software_version=_str_attr(h5.attrs.get("software_version", "")), layout=layout)
     return scan
 
 

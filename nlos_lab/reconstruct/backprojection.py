@@ -20,7 +20,7 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import pad_images, run_kernel
+from nlos_lab.reconstruct.kernel import run_kernel, time_major_images
 from nlos_lab.reconstruct.measurements import (
     check_factor,
     check_image,
@@ -99,8 +99,8 @@ class Backprojector:
             prepared = [self._prepare(i, images[start + q], jitter_s[start + q]) for q, i in enumerate(idx)]
             stack = np.stack([p[0] for p in prepared]).astype(np.float32)
             run_kernel(self._heat, self.grid, self.setup.laser_spots[idx], self.r1[idx],
-                       [p[1] for p in prepared], self.groups.wall_points, self.groups.r4, pad_images(stack),
-                       self.n_bins, self.time_start_s, self.time_bin_s, self.alpha)
+                       [p[1] for p in prepared], self.groups.wall_points, self.groups.r4, time_major_images(stack),
+                       self.n_bins, self.time_start_s, self.time_bin_s, self.alpha, time_major=True)
             self.positions_added.extend(idx)
             self._added.update(idx)
             self.updates += self.grid.n_voxels * len(idx) * self.groups.n_groups
@@ -122,6 +122,14 @@ class Backprojector:
 def backproject_scan(scan, grid: VoxelGrid, *, pixel_factor: int = 1, time_factor: int = 1,
                      alpha: float = 1.0, chunk: int | None = None, progress=None) -> Backprojector:
     """Batch backprojection of every acquired position of ``scan`` (calibration-spot pixels skipped)."""
+    if getattr(scan, "is_paired", False):
+        # issue 8: paired captures (one laser spot and one sensor spot per measurement) have their own kernel;
+        # pixel downsampling does not apply to them, time downsampling does
+        from nlos_lab.reconstruct.paired import PairedBackprojector
+
+        bp = PairedBackprojector(scan.setup, grid, time_factor=time_factor, alpha=alpha)
+        bp.add_scan(scan, chunk=chunk, progress=progress)
+        return bp
     bp = Backprojector(scan.setup, grid, usable_pixels=scan.usable_pixels(), pixel_factor=pixel_factor,
                        time_factor=time_factor, alpha=alpha)
     bp.add_scan(scan, chunk=chunk, progress=progress)

@@ -21,7 +21,8 @@ EXIT_FAILED = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scan", metavar="SCAN", help="scan file (nlos-lab-scan HDF5) to reconstruct")
+    parser.add_argument("scan", metavar="SCAN",
+                        help="scan file (nlos-lab-scan HDF5) or y-tal HDF5 capture to reconstruct")
     parser.add_argument("--out", required=True, metavar="RECON",
                         help="reconstruction file to write (HDF5); the points also go to the same name .ply")
     parser.add_argument("--preset", default="balanced", metavar="NAME",
@@ -94,8 +95,8 @@ def run(args) -> int:
     except InvalidParameterError as err:
         return _fail(str(err), EXIT_BAD_INPUT)
     try:
-        from nlos_lab.scanfile import read_scan
-        scan = read_scan(args.scan)
+        from nlos_lab.ytal import load_capture
+        scan = load_capture(args.scan)
     except (NlosLabError, OSError) as err:
         return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)
     t0 = time.perf_counter()

@@ -33,7 +33,8 @@ from nlos_lab.reconstruct.grid import VoxelGrid, check_voxel_size, wall_frame
 SEARCH_SIZE_M = (0.40, 0.40, 0.40)
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
+# fastmath lets LLVM vectorise the square roots and the min/max reductions (the inputs are finite geometry)
+@numba.njit(parallel=True, nogil=True, fastmath=True, cache=True)
 def _path_ranges(points, laser_spots, r1, pixels, r4, out_lo, out_hi):
     for q in numba.prange(points.shape[0]):
         sx, sy, sz = points[q, 0], points[q, 1], points[q, 2]
@@ -74,11 +75,36 @@ def window_path_range(setup: Setup, jitter_s=None) -> tuple[float, float]:
 
 
 def reachable_mask(setup: Setup, grid: VoxelGrid, jitter_s=None) -> np.ndarray:
-    """(nu, nv, nw) bool: voxels that may contain a point whose paths reach the window (exact test)."""
-    lo, hi = path_ranges(setup, grid.centres().reshape(-1, 3))
+    """(nu, nv, nw) bool: voxels that may contain a point whose paths reach the window (exact test).
+
+    Decided first on blocks of 2 × 2 × 2 voxels: a voxel centre is within h (half a voxel diagonal) of its
+    block's centre, so its path range lies within 2h of the block centre's (2-Lipschitz). A block whose
+    centre's range, widened or narrowed by 2h, settles the test for every voxel settles it; only the voxels
+    of the other blocks (near the reach's boundary) are tested one by one. Same answer as testing every
+    voxel, for about an eighth of the path ranges.
+    """
     w_lo, w_hi = window_path_range(setup, jitter_s)
-    slack = 2.0 * grid.half_diagonal_m
-    return ((hi + slack >= w_lo) & (lo - slack <= w_hi)).reshape(grid.shape)
+    h = grid.half_diagonal_m
+    slack = 2.0 * h
+    shape = np.asarray(grid.shape)
+    if np.any(shape < 4):
+        lo, hi = path_ranges(setup, grid.centres().reshape(-1, 3))
+        return ((hi + slack >= w_lo) & (lo - slack <= w_hi)).reshape(grid.shape)
+    vs = np.asarray(grid.voxel_size, dtype=np.float64)
+    nb = -(-shape // 2)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), axis=-1).reshape(-1, 3)
+    centres = grid.origin + ((2 * idx + 0.5) * vs) @ np.asarray(grid.axes, dtype=np.float64)
+    lo_b, hi_b = path_ranges(setup, centres)
+    surely_in = (hi_b - 2 * h + slack >= w_lo) & (lo_b + 2 * h - slack <= w_hi)
+    surely_out = (hi_b + 2 * h + slack < w_lo) | (lo_b - 2 * h - slack > w_hi)
+    block_of = lambda m: np.repeat(np.repeat(np.repeat(m.reshape(nb), 2, 0), 2, 1), 2, 2)[  # noqa: E731
+        :shape[0], :shape[1], :shape[2]]
+    mask = block_of(surely_in)
+    todo = np.argwhere(~block_of(surely_in | surely_out))
+    if len(todo):
+        lo, hi = path_ranges(setup, grid.voxel_to_world(todo).reshape(-1, 3))
+        mask[tuple(todo.T)] = (hi + slack >= w_lo) & (lo - slack <= w_hi)
+    return mask
 
 
 def wall_centre(setup: Setup) -> np.ndarray:

@@ -27,11 +27,21 @@ the inner loop has no branch. The pixel sum of one (voxel, laser) is accumulated
 a few hundred positive terms — and added into a float64 accumulator per voxel, so 40 000 measurements
 lose nothing (see docs/reconstruction.md).
 
-Voxels are processed in tiles (``prange`` over tiles, GIL released): a tile is an 8 × 8 block of
+Voxels are processed in tiles (``prange`` over tiles, GIL released): a tile is a 16 × 16 block of
 voxels in (u, v) at one w. Lateral neighbours at the same depth have almost the same path lengths, so a
 tile touches only a few bins of each image row (a tile along w would sweep whole rows: at 3 mm voxels
 the path grows by ~10 bins per voxel in depth), and inside a tile the loop runs over lasers outside and
 voxels inside, so those bins stay in cache while the tile's voxels use them.
+
+Memory layout: the inner loop is a gather (two loads per update, bins k and k + 1 of pixel j), so its
+speed is set by how many cache lines the gathered lanes touch. The kernel reads the images **time-major**
+(:func:`time_major_images`: ``(N, T + 3, P')``, pixels contiguous): the vector lanes are consecutive
+pixels, whose paths differ by about a bin, so their loads often share cache lines, and bin k + 1 is one
+row further. Indices are 32-bit and read through :func:`load_at` (no negative-index wrap-around test, so
+LLVM emits 32-bit-index ``vgatherdps`` instead of 64-bit-index gathers with a fix-up per lane). The
+arithmetic is the same, in the same order, as the pixel-major kernel of issue 3: results are
+bit-identical to it. ``bench/backprojection.py`` measures the kernel against a gather-only kernel with
+the same loads and no arithmetic (the practical ceiling).
 """
 
 from __future__ import annotations
@@ -40,13 +50,17 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.core.extending import intrinsic
 
 from nlos_lab.geometry import C_M_PER_S
 
 PAD_FRONT = 1
 PAD_BACK = 2
-TILE_U = 8
-TILE_V = 8
+TILE_U = 16
+TILE_V = 16
+INDEX_LIMIT = 2**31 - 1        # the kernel's image indices are int32
 
 # No 'nnan'/'ninf': the data are checked finite before they get here, but the clamps must keep their
 # IEEE meaning. Reassociation lets LLVM vectorise the pixel sum.
@@ -67,72 +81,122 @@ def pad_images(images: np.ndarray) -> np.ndarray:
     return out.reshape(n, p * stride)
 
 
-@numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)
-def backproject_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
-                      images, stride, n_bins, inv_c_dt, alpha, tile_u, tile_v):
-    """Add the contributions of the given lasers to ``heat`` (float64, flat, C order over ``shape``).
+def time_major_rows(n_bins: int) -> int:
+    """Rows (time samples) of the time-major images: T plus one zero bin in front and two behind."""
+    return n_bins + PAD_FRONT + PAD_BACK
 
-    ``a_offset_bins[i]`` = (jitter_i − time_start)/time_bin − 0.5 + PAD_FRONT, per laser.
-    ``images`` (N, P·stride) float32 padded (see :func:`pad_images`); ``inv_c_dt`` = 1/(c·time_bin).
+
+def time_major_stride(n_pixels: int) -> int:
+    """Row length (pixels) of the time-major images, rounded up to 16 floats for aligned rows."""
+    return ((n_pixels + 15) // 16) * 16
+
+
+def time_major_images(images: np.ndarray) -> np.ndarray:
+    """(N, P, T) images → (N, (T + 3)·P') float32, time-major, zero padded as the kernel reads them.
+
+    Row r of position n holds bin r − 1 of every pixel (rows 0, T + 1 and T + 2 are zeros).
+    """
+    n, p, t = images.shape
+    stride = time_major_stride(p)
+    out = np.zeros((n, time_major_rows(t), stride), dtype=np.float32)
+    out[:, PAD_FRONT:PAD_FRONT + t, :p] = np.swapaxes(images, 1, 2)
+    return out.reshape(n, -1)
+
+
+@numba.njit(parallel=True, nogil=True, cache=True)
+def _pixel_major_to_time_major(padded, n_pix, row_stride, out, out_stride):
+    # padded (N, P·row_stride) pixel-major → out (N, rows·out_stride) time-major; rows = row_stride here
+    n = padded.shape[0]
+    rows = out.shape[1] // out_stride
+    for m in numba.prange(n * rows):
+        i = m // rows
+        r = m % rows
+        for j in range(n_pix):
+            out[i, r * out_stride + j] = padded[i, j * row_stride + r]
+
+
+def time_major_from_padded(padded: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
+    """The time-major images from :func:`pad_images`' pixel-major ones (same values, same zero padding)."""
+    stride = time_major_stride(n_pixels)
+    rows = time_major_rows(n_bins)
+    out = np.zeros((padded.shape[0], rows * stride), dtype=np.float32)
+    _pixel_major_to_time_major(np.ascontiguousarray(padded, dtype=np.float32), int(n_pixels),
+                               int(padded_row_stride(n_bins)), out, int(stride))
+    return out
+
+
+@intrinsic
+def load_at(typingctx, arr, idx):
+    """``arr[idx]`` of a contiguous 1-D array, without numba's negative-index wrap-around (idx >= 0)."""
+    if not isinstance(arr, types.Array) or arr.ndim != 1 or not isinstance(idx, types.Integer):
+        return None
+    sig = arr.dtype(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        index = args[1]
+        if index.type.width < 64:
+            index = builder.sext(index, ir.IntType(64))
+        return builder.load(builder.gep(ary.data, [index], inbounds=True))
+
+    return sig, codegen
+
+
+@numba.njit(nogil=True, fastmath=FASTMATH, cache=True)
+def tile_terms(tile, shape, origin, axes, voxel_size, laser_spots, r1, a_offset_bins, pixels, r4, inv_c_dt, alpha,
+               tile_u, tile_v):
+    """The voxels of the tile that starts at voxel ``tile`` = (a0, b0, c) and their per-laser and per-pixel
+    terms (see the module docstring): voxels a0 ≤ a < a0 + tile_u, b0 ≤ b < b0 + tile_v (cut at the grid's
+    edge) in layer c.
+
+    Returns (flat indices (nt,), A (nt, N) f4, r2^α (nt, N) f8, B (nt, P) f4, r3^α (nt, P) f4).
     """
     nu, nv, nw = shape[0], shape[1], shape[2]
     n_las = laser_spots.shape[0]
     n_pix = pixels.shape[0]
-    tiles_u = (nu + tile_u - 1) // tile_u
-    tiles_v = (nv + tile_v - 1) // tile_v
-    n_tiles = tiles_u * tiles_v * nw
-    x_max = np.float32(n_bins + PAD_FRONT)         # clamp target: a zero bin, and the bin after it is zero
+    a0, b0, c = tile[0], tile[1], tile[2]
+    a_end = min(nu, a0 + tile_u)
+    b_end = min(nv, b0 + tile_v)
+    nt = (a_end - a0) * (b_end - b0)
     unit_alpha = alpha == 1.0
     zero_alpha = alpha == 0.0
-    for t in numba.prange(n_tiles):
-        # a tile is a tile_u × tile_v block of voxels in one w layer: neighbours at the same depth have
-        # nearly the same paths, so the tile reads only a few bins of each image row
-        c = t % nw
-        b0 = ((t // nw) % tiles_v) * tile_v
-        a0 = (t // (nw * tiles_v)) * tile_u
-        a_end = min(nu, a0 + tile_u)
-        b_end = min(nv, b0 + tile_v)
-        nt = (a_end - a0) * (b_end - b0)
-        flats = np.empty(nt, dtype=np.int64)
-        q = 0
-        for a in range(a0, a_end):
-            for b in range(b0, b_end):
-                flats[q] = (a * nv + b) * nw + c
-                q += 1
-        a_bins = np.empty((nt, n_las), dtype=np.float32)
-        w_las = np.empty((nt, n_las), dtype=np.float64)
-        b_bins = np.empty((nt, n_pix), dtype=np.float32)
-        w_pix = np.empty((nt, n_pix), dtype=np.float32)
-        path_pix = np.empty(n_pix, dtype=np.float64)
-        acc = np.empty(nt, dtype=np.float64)
-        for q in range(nt):
-            flat = flats[q]
-            a = flat // (nv * nw)
-            b = (flat // nw) % nv
+    flats = np.empty(nt, dtype=np.int64)
+    a_bins = np.empty((nt, n_las), dtype=np.float32)
+    w_las = np.empty((nt, n_las), dtype=np.float64)
+    b_bins = np.empty((nt, n_pix), dtype=np.float32)
+    w_pix = np.empty((nt, n_pix), dtype=np.float32)
+    path_pix = np.empty(n_pix, dtype=np.float64)
+    r3_pix = np.empty(n_pix, dtype=np.float64)
+    q = 0
+    for a in range(a0, a_end):
+        for b in range(b0, b_end):
+            flats[q] = (a * nv + b) * nw + c
             sx = origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0] \
                 + c * voxel_size[2] * axes[2, 0]
             sy = origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1] \
                 + c * voxel_size[2] * axes[2, 1]
             sz = origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2] \
                 + c * voxel_size[2] * axes[2, 2]
-            r_min = math.inf
+            # simple loops (no branch, no reduction mixed with stores) so that LLVM vectorises the square roots
             for j in range(n_pix):
                 dx = sx - pixels[j, 0]
                 dy = sy - pixels[j, 1]
                 dz = sz - pixels[j, 2]
                 r3 = math.sqrt(dx * dx + dy * dy + dz * dz)
-                path = r3 + r4[j]
-                path_pix[j] = path
-                if path < r_min:
-                    r_min = path
-                if unit_alpha:
-                    w_pix[q, j] = r3
-                elif zero_alpha:
-                    w_pix[q, j] = 1.0
-                else:
-                    w_pix[q, j] = r3 ** alpha
+                r3_pix[j] = r3
+                path_pix[j] = r3 + r4[j]
+            r_min = path_pix.min()
             for j in range(n_pix):
                 b_bins[q, j] = (path_pix[j] - r_min) * inv_c_dt
+            if unit_alpha:
+                for j in range(n_pix):
+                    w_pix[q, j] = r3_pix[j]
+            elif zero_alpha:
+                for j in range(n_pix):
+                    w_pix[q, j] = 1.0
+            else:
+                for j in range(n_pix):
+                    w_pix[q, j] = r3_pix[j] ** alpha
             for i in range(n_las):
                 dx = sx - laser_spots[i, 0]
                 dy = sy - laser_spots[i, 1]
@@ -145,7 +209,38 @@ def backproject_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_
                     w_las[q, i] = 1.0
                 else:
                     w_las[q, i] = r2 ** alpha
-            acc[q] = heat[flat]
+            q += 1
+    return flats, a_bins, w_las, b_bins, w_pix
+
+
+def all_tiles(shape, tile_u: int = TILE_U, tile_v: int = TILE_V) -> np.ndarray:
+    """(M, 3) int64: the first voxel (a0, b0, c) of every tile of a grid of ``shape``, layer fastest."""
+    a0, b0, c = np.meshgrid(np.arange(0, shape[0], tile_u), np.arange(0, shape[1], tile_v), np.arange(shape[2]),
+                            indexing="ij")
+    return np.ascontiguousarray(np.stack([a0.ravel(), b0.ravel(), c.ravel()], axis=1), dtype=np.int64)
+
+
+@numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)
+def backproject_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
+                      images, stride, n_bins, inv_c_dt, alpha, tiles, tile_u, tile_v):
+    """Add the contributions of the given lasers to the voxels of ``tiles`` ((M, 3) first voxels, see
+    :func:`all_tiles`; tiles must not overlap) in ``heat`` (float64, flat, C order over ``shape``).
+
+    ``a_offset_bins[i]`` = (jitter_i − time_start)/time_bin − 0.5 + PAD_FRONT, per laser.
+    ``images`` (N, (T + 3)·stride) float32 time-major (see :func:`time_major_images`), ``stride`` its
+    row length in pixels; ``inv_c_dt`` = 1/(c·time_bin).
+    """
+    n_las = laser_spots.shape[0]
+    n_pix = pixels.shape[0]
+    x_max = np.float32(n_bins + PAD_FRONT)         # clamp target: a zero bin, and the bin after it is zero
+    row = np.int32(stride)
+    for t in numba.prange(tiles.shape[0]):
+        flats, a_bins, w_las, b_bins, w_pix = tile_terms(tiles[t], shape, origin, axes, voxel_size, laser_spots, r1,
+                                                         a_offset_bins, pixels, r4, inv_c_dt, alpha, tile_u, tile_v)
+        nt = flats.shape[0]
+        acc = np.empty(nt, dtype=np.float64)
+        for q in range(nt):
+            acc[q] = heat[flats[q]]
         for i in range(n_las):
             img = images[i]
             for q in range(nt):
@@ -157,25 +252,44 @@ def backproject_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_
                     x = min(max(a_i + bq[j], np.float32(0.0)), x_max)
                     k = np.int32(x)
                     f = x - np.float32(k)
-                    base = j * stride + k
-                    lo = img[base]
-                    s += wq[j] * (lo + f * (img[base + 1] - lo))
+                    base = np.int32(k * row + np.int32(j))
+                    lo = load_at(img, base)
+                    s += wq[j] * (lo + f * (load_at(img, np.int32(base + row)) - lo))
                 acc[q] += w_las[q, i] * np.float64(s)
         for q in range(nt):
             heat[flats[q]] = acc[q]
 
 
-def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, padded_images, n_bins: int,
-               time_start_s: float, time_bin_s: float, alpha: float, tile_u: int = TILE_U,
-               tile_v: int = TILE_V) -> None:
-    """Typed front end of :func:`backproject_tiles`; ``heat`` (float64, flat) is updated in place."""
+def kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s: float, time_bin_s: float) -> tuple:
+    """The geometry arguments of the kernels, typed and contiguous."""
     jitter = np.asarray(jitter_s, dtype=np.float64)
     a_offset = (jitter - time_start_s) / time_bin_s - 0.5 + PAD_FRONT
-    backproject_tiles(
-        heat, np.ascontiguousarray(grid.origin, dtype=np.float64), np.ascontiguousarray(grid.axes),
-        np.ascontiguousarray(grid.voxel_size), np.asarray(grid.shape, dtype=np.int64),
-        np.ascontiguousarray(laser_spots, dtype=np.float64), np.ascontiguousarray(r1, dtype=np.float64),
-        np.ascontiguousarray(a_offset), np.ascontiguousarray(pixels, dtype=np.float64),
-        np.ascontiguousarray(r4, dtype=np.float64), padded_images,
-        int(padded_row_stride(n_bins)), int(n_bins), 1.0 / (C_M_PER_S * time_bin_s), float(alpha),
-        int(tile_u), int(tile_v))
+    return (np.ascontiguousarray(grid.origin, dtype=np.float64), np.ascontiguousarray(grid.axes, dtype=np.float64),
+            np.ascontiguousarray(grid.voxel_size, dtype=np.float64), np.asarray(grid.shape, dtype=np.int64),
+            np.ascontiguousarray(laser_spots, dtype=np.float64), np.ascontiguousarray(r1, dtype=np.float64),
+            np.ascontiguousarray(a_offset), np.ascontiguousarray(pixels, dtype=np.float64),
+            np.ascontiguousarray(r4, dtype=np.float64))
+
+
+def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, padded_images, n_bins: int,
+               time_start_s: float, time_bin_s: float, alpha: float, tile_u: int = TILE_U,
+               tile_v: int = TILE_V, *, time_major: bool = False, tiles: np.ndarray | None = None) -> None:
+    """Typed front end of :func:`backproject_tiles`; ``heat`` (float64, flat) is updated in place.
+
+    ``padded_images``: pixel-major from :func:`pad_images` (converted here), or with ``time_major=True``
+    already from :func:`time_major_images` (what the streaming callers pass, saving the conversion).
+    ``tiles``: only these tiles (see :func:`all_tiles`; default every tile of the grid).
+    """
+    n_pix = int(np.asarray(pixels).shape[0])
+    stride = time_major_stride(n_pix)
+    if time_rows_too_large(n_bins, stride):
+        raise ValueError(f"images of {n_pix} pixels × {n_bins} bins exceed the kernel's 32-bit indices")
+    images = padded_images if time_major else time_major_from_padded(padded_images, n_pix, n_bins)
+    backproject_tiles(heat, *kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s),
+                      images, int(stride), int(n_bins), 1.0 / (C_M_PER_S * time_bin_s), float(alpha),
+                      all_tiles(grid.shape, tile_u, tile_v) if tiles is None else np.ascontiguousarray(tiles, np.int64),
+                      int(tile_u), int(tile_v))
+
+
+def time_rows_too_large(n_bins: int, stride: int) -> bool:
+    return time_major_rows(n_bins) * stride > INDEX_LIMIT

@@ -40,6 +40,10 @@ class ReconParams:
     max_voxels: int = 20_000_000        # refuse larger grids (memory: ~16 bytes per voxel and stage)
     chunk_positions: int = 15           # positions per kernel call (progress granularity; each call
                                         # recomputes the per-voxel pixel terms, so not too few)
+    adaptive: bool = False              # fine pass by adaptive refinement (adaptive.py) instead of the full grid
+    adaptive_block: int = 8             # refinement block edge, fine voxels
+    adaptive_keep: float = 0.5          # a block stays if its V reaches adaptive_keep × conf_v0 (adaptive.py)
+    memory_budget_bytes: int | None = None   # refuse reconstructions estimated above it (None: MemAvailable)
 
     def __post_init__(self):
         for name in ("voxel_size_m", "coarse_voxel_m", "log_sigma_m", "conf_k"):
@@ -47,7 +51,7 @@ class ReconParams:
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise InvalidParameterError(f"{name} must be a positive number, got {value!r}")
         for name in ("pixel_factor", "time_factor", "coarse_pixel_factor", "coarse_time_factor",
-                     "conf_window", "coarse_conf_window", "max_voxels", "chunk_positions"):
+                     "conf_window", "coarse_conf_window", "max_voxels", "chunk_positions", "adaptive_block"):
             check_factor(name, getattr(self, name))
         if not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise InvalidParameterError(f"alpha must be >= 0, got {self.alpha}")
@@ -59,6 +63,12 @@ class ReconParams:
             raise InvalidParameterError(f"margin_m must be >= 0, got {self.margin_m}")
         if not (math.isfinite(self.coarse_min_heat) and 0 <= self.coarse_min_heat <= 1):
             raise InvalidParameterError(f"coarse_min_heat must be in [0, 1], got {self.coarse_min_heat}")
+        if not isinstance(self.adaptive, bool):
+            raise InvalidParameterError(f"adaptive must be True or False, got {self.adaptive!r}")
+        if not (math.isfinite(self.adaptive_keep) and 0 <= self.adaptive_keep <= 1):
+            raise InvalidParameterError(f"adaptive_keep must be in [0, 1], got {self.adaptive_keep}")
+        if self.memory_budget_bytes is not None:
+            check_factor("memory_budget_bytes", self.memory_budget_bytes)
         for name in ("threshold", "coarse_threshold", "conf_v0"):
             value = getattr(self, name)
             if not (math.isfinite(value) and -1 < value < 1):
@@ -74,7 +84,8 @@ class ReconParams:
 PRESETS: dict[str, ReconParams] = {
     "fast": ReconParams(preset="fast", voxel_size_m=5.0e-3, pixel_factor=4, time_factor=2),
     "balanced": ReconParams(preset="balanced", voxel_size_m=3.0e-3, pixel_factor=2, time_factor=1),
-    "fine": ReconParams(preset="fine", voxel_size_m=1.7e-3, pixel_factor=1, time_factor=1),
+    # adaptive refinement: same surfaces as the full fine grid (tests/test_recon_adaptive.py), fewer updates
+    "fine": ReconParams(preset="fine", voxel_size_m=1.7e-3, pixel_factor=1, time_factor=1, adaptive=True),
 }
 
 

@@ -9,12 +9,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nlos_lab.errors import MemoryBudgetError, ReconstructionError
+from nlos_lab.reconstruct.adaptive import refine
 from nlos_lab.reconstruct.backprojection import backproject_scan
 from nlos_lab.reconstruct.coarse import check_box_reach, fine_grid, object_voxels, search_grid
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
 from nlos_lab.reconstruct.measurements import check_image
+from nlos_lab.reconstruct.memory import check_fits, pass_estimate
 from nlos_lab.reconstruct.params import ReconParams
+from nlos_lab.reconstruct.prepared import PreparedScan
 from nlos_lab.reconstruct.surfaces import Surface, extract_surface
 
 Progress = Callable[[str], None]
@@ -64,24 +67,74 @@ def check_scan_data(scan) -> list[int]:
 
 
 def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, time_factor: int, window: int,
-            progress: Progress | None, label: str) -> Volume:
+            progress: Progress | None, label: str, chunk: int | None = -1, kept_voxels: int = 0) -> Volume:
+    chunk = params.chunk_positions if chunk == -1 else chunk
     if grid.n_voxels > params.max_voxels:
         raise MemoryBudgetError(
             f"the {label} grid {grid.shape} has {grid.n_voxels:,} voxels, more than the limit of "
             f"{params.max_voxels:,} (~{16 * grid.n_voxels / 1e9:.1f} GB); use coarser voxels or a smaller box")
+    check_memory(scan, grid, params, label, pixel_factor=pixel_factor, time_factor=time_factor, chunk=chunk,
+                 kept_voxels=kept_voxels)
 
     def report(done, total):
         if progress is not None:
             progress(f"{label}: backprojected {done}/{total} laser positions")
 
     t0 = time.perf_counter()
-    bp = backproject_scan(scan, grid, pixel_factor=pixel_factor, time_factor=time_factor, alpha=params.alpha,
-                          chunk=params.chunk_positions, progress=report)
+    if getattr(scan, "is_paired", False):
+        bp = backproject_scan(scan, grid, pixel_factor=pixel_factor, time_factor=time_factor, alpha=params.alpha,
+                              chunk=params.chunk_positions, progress=report)
+        heat, updates = bp.heatmap, bp.updates
+    else:
+        heat, updates = _stream_positions(scan, grid, params, pixel_factor, time_factor, chunk, report)
     t_bp = time.perf_counter() - t0
-    heat = bp.heatmap
     filt = apply_filter(heat, params.filter, voxel_size=grid.voxel_size, log_sigma_m=params.log_sigma_m)
     conf = confidence(filt, k=params.conf_k, v0=params.conf_v0, window=window)
-    return Volume(grid=grid, heatmap=heat, filtered=filt, confidence=conf, updates=bp.updates, backprojection_s=t_bp)
+    return Volume(grid=grid, heatmap=heat, filtered=filt, confidence=conf, updates=updates, backprojection_s=t_bp)
+
+
+def check_memory(scan, grid: VoxelGrid, params: ReconParams, label: str, *, pixel_factor: int, time_factor: int,
+                 chunk: int | None, adaptive: bool = False, kept_voxels: int = 0) -> None:
+    """Refuse (MemoryBudgetError) a pass whose estimated peak memory exceeds the budget (memory.py)."""
+    if getattr(scan, "is_paired", False):
+        return      # paired captures (issue 8) have their own data layout; the voxel limit still applies
+    n_positions = int(np.count_nonzero(np.asarray(scan.acquired, dtype=bool)))
+    est = pass_estimate(grid.n_voxels, n_positions=n_positions, n_pixels=int(np.count_nonzero(scan.usable_pixels())),
+                        n_bins=scan.setup.n_bins, pixel_factor=pixel_factor, time_factor=time_factor, chunk=chunk,
+                        adaptive=adaptive, kept_voxels=kept_voxels)
+    check_fits(est, params, label, grid.shape, float(np.max(grid.voxel_size)))
+
+
+def _stream_positions(scan, grid: VoxelGrid, params: ReconParams, pixel_factor: int, time_factor: int,
+                      chunk: int | None, report) -> tuple[np.ndarray, int]:
+    """Backproject the acquired positions ``chunk`` at a time (all at once if None): only one chunk's
+    prepared images exist at any time, so memory beyond the scan's own data does not grow with positions."""
+    positions = [int(i) for i in np.flatnonzero(np.asarray(scan.acquired, dtype=bool))]
+    heat = np.zeros(grid.n_voxels, dtype=np.float64)
+    step = len(positions) if chunk is None else max(1, int(chunk))
+    updates = 0
+    for start in range(0, len(positions), step):
+        prepared = PreparedScan(scan, pixel_factor=pixel_factor, time_factor=time_factor,
+                                positions=positions[start:start + step])
+        prepared.backproject(heat, grid, params.alpha)
+        updates += grid.n_voxels * prepared.n_measurements
+        del prepared
+        report(min(len(positions), start + step), len(positions))
+    return heat.reshape(grid.shape), updates
+
+
+def _adaptive_volume(scan, grid: VoxelGrid, params: ReconParams, positions, coarse_voxel_m, progress,
+                     kept_voxels=0):
+    """The fine pass by adaptive refinement (adaptive.py); levels no coarser than ``coarse_voxel_m`` (m)."""
+    if grid.n_voxels > params.max_voxels:
+        raise MemoryBudgetError(
+            f"the fine pass grid {grid.shape} has {grid.n_voxels:,} voxels, more than the limit of "
+            f"{params.max_voxels:,} (~{16 * grid.n_voxels / 1e9:.1f} GB); use coarser voxels or a smaller box")
+    check_memory(scan, grid, params, "fine pass (adaptive)", pixel_factor=params.pixel_factor,
+                 time_factor=params.time_factor, chunk=None, adaptive=True, kept_voxels=kept_voxels)
+    prepared = PreparedScan(scan, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
+                            positions=positions)
+    return refine(prepared, grid, params, coarse_voxel_m=coarse_voxel_m, progress=progress)
 
 
 def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: VoxelGrid | None = None,
@@ -98,6 +151,7 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     timings: dict = {}
     coarse_vol = None
     coarse_info: dict = {}
+    coarsest_level_m = None
     if grid is None and box is not None:
         lo = np.array(box[0::2], dtype=np.float64)
         hi = np.array(box[1::2], dtype=np.float64)
@@ -107,12 +161,15 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         check_box_reach(setup, grid, scan.jitter_s[positions])
     else:
         t0 = time.perf_counter()
-        search = search_grid(setup, params.coarse_voxel_m, jitter_s=scan.jitter_s[positions])
+        # issue 8: captures imported from y-tal may span a wider relay wall: the search cube covers it
+        from nlos_lab.reconstruct.paired import coarse_search_extent
+        search_size_m, coarse_voxel_m = coarse_search_extent(setup, params.coarse_voxel_m)
+        search = search_grid(setup, coarse_voxel_m, jitter_s=scan.jitter_s[positions], size_m=search_size_m)
         if progress is not None:
-            progress(f"coarse pass: {search.shape} voxels of {params.coarse_voxel_m * 1e3:.1f} mm")
+            progress(f"coarse pass: {search.shape} voxels of {coarse_voxel_m * 1e3:.1f} mm")
         coarse_vol = _volume(scan, search, params, pixel_factor=params.coarse_pixel_factor,
                              time_factor=params.coarse_time_factor, window=params.coarse_conf_window,
-                             progress=progress, label="coarse pass")
+                             progress=progress, label="coarse pass", chunk=None)
         pts, weights = object_voxels(coarse_vol.confidence, search, params.coarse_threshold,
                                      heat=coarse_vol.heatmap, min_heat=params.coarse_min_heat)
         grid = fine_grid(pts, weights, search, setup.wall_normal, params.voxel_size_m, params.margin_m,
@@ -121,11 +178,18 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         timings["coarse_backprojection_s"] = coarse_vol.backprojection_s
         timings["coarse_updates"] = coarse_vol.updates
         coarse_info = {"grid": search.to_dict(), "object_voxels": len(pts)}
+        coarsest_level_m = float(np.max(search.voxel_size))
     if progress is not None:
         progress(f"fine pass: {grid.shape} voxels of {params.voxel_size_m * 1e3:.2f} mm, "
                  f"{len(positions)} positions")
-    vol = _volume(scan, grid, params, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
-                  window=params.conf_window, progress=progress, label="fine pass")
+    if params.adaptive and not getattr(scan, "is_paired", False):
+        vol = _adaptive_volume(scan, grid, params, positions, coarsest_level_m, progress,
+                               kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels)
+        timings["adaptive_levels"] = [level.to_dict() for level in vol.levels]
+    else:
+        vol = _volume(scan, grid, params, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
+                      window=params.conf_window, progress=progress, label="fine pass",
+                      kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels)
     t0 = time.perf_counter()
     wall_point = setup.laser_spots.mean(axis=0)
     surface = extract_surface(vol.confidence, vol.filtered, grid, wall_point, setup.wall_normal, params.threshold,

@@ -1,0 +1,241 @@
+"""Throughput of the backprojection kernel, against the issue-3 kernel and a gather-only ceiling.
+
+Three kernels run on the same random images and grid, in the same process, one after the other:
+
+* **issue 3**: the kernel as the reconstruction issue left it (``bench/_kernel_issue3.py``), the baseline;
+* **current**: ``nlos_lab.reconstruct.kernel`` (time-major images, 16 × 16 tiles, 32-bit index loads);
+* **gather-only**: the current kernel's loops, tiles and loads with the arithmetic taken out: the
+  per-voxel bin offsets are truncated to integers once per tile, and the inner loop only adds them,
+  clamps, loads bins k and k + 1 of the pixel and sums the two loads (no interpolation, no weights, no
+  float-to-int conversion). It reads the same image elements (to within one bin) in the same order, so it
+  is the practical ceiling of this memory-access pattern on this machine.
+
+Cases: the paper's measurement size (60 positions × 672 pixels × 512 bins of 2 ps) with a voxel count
+that runs in about a second, and Arellano et al.'s mannequin size (162³ voxels × 59 positions × 336
+pixels × 512 bins). The latter takes about a minute on 2 cores, so by default only a slab of
+``--slab`` w-layers of the grid is timed and the full time is *extrapolated* (time × 162 / slab; the
+kernel's work is the same for every w-layer, and the table says so); ``--full`` times the whole grid once.
+
+The time window is fitted to each grid (it opens 5 bins before the shortest path through the grid) and
+the table gives the share of (voxel, laser, pixel) paths that land inside it (the others read padding
+zeros, which are cheap, so a low share would flatter the throughput). Reported: medians of ``--repeats``
+runs after one warm-up run, wall time and process CPU time (both threads), the system load average.
+
+    python bench/backprojection.py [--repeats 5] [--slab 16] [--full]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _kernel_issue3 import run_baseline  # noqa: E402
+from _report import machine_line, markdown_table, update_section  # noqa: E402
+
+from nlos_lab.geometry import C_M_PER_S, default_setup, fit_time_window  # noqa: E402
+from nlos_lab.reconstruct import kernel as K  # noqa: E402
+from nlos_lab.reconstruct.grid import VoxelGrid  # noqa: E402
+from nlos_lab.reconstruct.kernel import all_tiles, load_at, tile_terms  # noqa: E402
+
+SECTION = "Backprojection kernel (bench/backprojection.py)"
+
+
+@numba.njit(parallel=True, nogil=True, fastmath=K.FASTMATH, cache=True)
+def gather_only_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
+                      images, stride, n_bins, inv_c_dt, alpha, tiles, tile_u, tile_v):
+    """The current kernel's loops and loads, without its arithmetic (see the module docstring)."""
+    n_las = laser_spots.shape[0]
+    row = np.int32(stride)
+    k_max = np.int32(n_bins + K.PAD_FRONT)
+    for t in numba.prange(tiles.shape[0]):
+        flats, a_bins, w_las, b_bins, w_pix = tile_terms(tiles[t], shape, origin, axes, voxel_size, laser_spots, r1,
+                                                         a_offset_bins, pixels, r4, inv_c_dt, alpha, tile_u, tile_v)
+        nt = flats.shape[0]
+        n_pad = b_bins.shape[1]                     # the pixels, as the kernel loops over them
+        ka = np.empty((nt, n_las), dtype=np.int32)
+        kb = np.empty((nt, n_pad), dtype=np.int32)
+        for q in range(nt):
+            for i in range(n_las):
+                ka[q, i] = np.int32(max(a_bins[q, i], np.float32(0.0)))
+            for j in range(n_pad):
+                kb[q, j] = np.int32(b_bins[q, j])
+        acc = np.zeros(nt, dtype=np.float64)
+        for i in range(n_las):
+            img = images[i]
+            for q in range(nt):
+                a_i = ka[q, i]
+                kq = kb[q]
+                s = np.float32(0.0)
+                for j in range(n_pad):
+                    base = np.int32(min(np.int32(a_i + kq[j]), k_max) * row + np.int32(j))
+                    s += load_at(img, base) + load_at(img, np.int32(base + row))
+                acc[q] += np.float64(s)
+        for q in range(nt):
+            heat[flats[q]] += acc[q]
+
+
+class Problem:
+    """Random images on the bench geometry, a cubic grid in front of the wall, a fitted time window."""
+
+    def __init__(self, n_positions, n_pixels, n_bins, n_side, voxel_m, seed=0):
+        setup = default_setup(n_positions=n_positions, n_pixels=n_pixels, n_bins=n_bins)
+        half = n_side * voxel_m / 2
+        self.grid = VoxelGrid.from_world_box([-half, -half, 0.25 - half], [half, half, 0.25 + half], voxel_m)
+        self.setup, _ = fit_time_window(setup, self.grid.corners(), margin_bins=5)
+        rng = np.random.default_rng(seed)
+        self.images = rng.random((n_positions, n_pixels, n_bins), dtype=np.float32)
+        self.jitter_s = rng.normal(0.0, 2 * self.setup.time_bin_s, n_positions)
+        self.pixels = self.setup.wall_pixels
+        self.r4 = np.linalg.norm(self.pixels - self.setup.camera_origin, axis=1)
+        self.padded = K.pad_images(self.images)
+        self.time_major = K.time_major_images(self.images)
+
+    def slab(self, n_layers: int) -> VoxelGrid:
+        g = self.grid
+        return VoxelGrid(origin=g.origin, axes=g.axes, voxel_size=g.voxel_size,
+                         shape=(g.shape[0], g.shape[1], min(n_layers, g.shape[2])))
+
+    def updates(self, grid) -> int:
+        return grid.n_voxels * self.setup.n_positions * self.setup.n_pixels
+
+    def share_in_window(self, n_sample=200) -> float:
+        """Share of (voxel, laser, pixel) paths of a random voxel sample that land inside the window."""
+        s = self.setup
+        rng = np.random.default_rng(1)
+        idx = rng.integers(0, self.grid.shape, size=(n_sample, 3))
+        pts = self.grid.voxel_to_world(idx).reshape(-1, 3)
+        r2 = np.linalg.norm(pts[:, None, :] - s.laser_spots[None], axis=2) + s.r1()[None]
+        r3 = np.linalg.norm(pts[:, None, :] - self.pixels[None], axis=2) + self.r4[None]
+        t = (r2[:, :, None] + r3[:, None, :]) / C_M_PER_S
+        return float(np.mean((t >= s.time_start_s) & (t < s.window.time_end_s)))
+
+    def run(self, kind: str, grid) -> None:
+        s = self.setup
+        heat = np.zeros(grid.n_voxels)
+        if kind == "issue 3":
+            run_baseline(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.padded,
+                         s.n_bins, s.time_start_s, s.time_bin_s, 1.0)
+        elif kind == "current":
+            K.run_kernel(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.time_major,
+                         s.n_bins, s.time_start_s, s.time_bin_s, 1.0, time_major=True)
+        else:
+            args = K.kernel_args(grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
+                                 s.time_start_s, s.time_bin_s)
+            gather_only_tiles(heat, *args, self.time_major, K.time_major_stride(s.n_pixels), s.n_bins,
+                              1.0 / (C_M_PER_S * s.time_bin_s), 1.0, all_tiles(grid.shape), K.TILE_U, K.TILE_V)
+
+
+def timed(fn, repeats: int, warmup: int = 1) -> tuple[float, float, list[float]]:
+    """(median wall s, median CPU s, wall times) over ``repeats`` runs after ``warmup`` runs."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu), wall
+
+
+def timed_round_robin(fns: dict, repeats: int) -> dict:
+    """{name: (median wall s, median CPU s, wall times)}; each repeat runs every function once, in turn."""
+    for fn in fns.values():
+        fn()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (statistics.median(wall[k]), statistics.median(cpu[k]), wall[k]) for k in fns}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per kernel (the median is reported)")
+    ap.add_argument("--side", type=int, default=32, help="voxels per side of the paper-size case (3 mm voxels)")
+    ap.add_argument("--slab", type=int, default=16, help="w-layers of the 162³ grid timed (the rest extrapolated)")
+    ap.add_argument("--full", action="store_true", help="time the whole 162³ grid once (about a minute)")
+    ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    load_before = os.getloadavg()
+    rows = []
+
+    paper = Problem(60, 672, 512, args.side, 3e-3)
+    up = paper.updates(paper.grid)
+    kinds = ("issue 3", "current", "gather-only")
+    # round robin (each repeat runs every kernel once), so that load from other work hits them alike
+    results = timed_round_robin({k: (lambda k=k: paper.run(k, paper.grid)) for k in kinds}, args.repeats)
+    for kind, (wall, cpu, all_wall) in results.items():
+        print(f"{kind:12s} {wall:.3f} s  {up / wall / 1e9:.2f} G/s  (cpu {cpu:.3f} s; runs "
+              f"{', '.join(f'{w:.2f}' for w in all_wall)})", flush=True)
+    ceiling = up / results["gather-only"][0]
+    base = up / results["issue 3"][0]
+    share = paper.share_in_window()
+    shape = "×".join(map(str, paper.grid.shape))
+    for kind, (wall, cpu, _) in results.items():
+        rate = up / wall
+        rows.append([f"60 × 672 × 512, {shape} voxels of 3 mm", kind, f"{wall:.3f}", f"{up / 1e9:.2f}",
+                     f"{rate / 1e9:.2f}", f"{up / cpu / 1e9:.2f}", f"{rate / ceiling:.0%}", f"{rate / base:.2f}",
+                     f"{share:.0%}", "measured"])
+
+    big = Problem(59, 336, 512, 162, 1e-3, seed=2)
+    n_layers = big.grid.shape[2] if args.full else args.slab
+    sub = big.slab(n_layers)
+    reps = 1 if args.full else max(1, min(args.repeats, 3))
+    wall, cpu, all_wall = timed(lambda: big.run("current", sub), reps, warmup=0 if args.full else 1)
+    full_up = big.updates(big.grid)
+    scale = big.grid.shape[2] / n_layers
+    est = wall * scale
+    how = ("measured (whole grid, 1 run)" if args.full
+           else f"extrapolated: {n_layers} of 162 w-layers timed × {scale:.2f}")
+    print(f"162³ × 59 × 336 × 512: {how}: {est:.1f} s ({full_up / est / 1e9:.2f} G/s)", flush=True)
+    rows.append(["162³ × 59 × 336 × 512, 1 mm voxels", "current", f"{est:.1f}", f"{full_up / 1e9:.1f}",
+                 f"{full_up / est / 1e9:.2f}", f"{big.updates(sub) / cpu / 1e9:.2f}", "—", "—",
+                 f"{big.share_in_window():.0%}", how])
+    load_after = os.getloadavg()
+    total = time.perf_counter() - t_start
+    header = ["case", "kernel", "time s", "G updates", "G upd/s", "G upd per CPU-s", "of ceiling",
+              "× issue 3", "paths in window", "how"]
+    table = markdown_table(header, rows)
+    print(table)
+    if args.no_write:
+        return 0
+    body = "\n".join([
+        f"Machine: {machine_line()}. Written by `python bench/backprojection.py --repeats {args.repeats} "
+        f"--slab {args.slab}{' --full' if args.full else ''}` in {total:.0f} s. Load average (1, 5, 15 min) "
+        f"before {load_before[0]:.2f}, {load_before[1]:.2f}, {load_before[2]:.2f}, after "
+        f"{load_after[0]:.2f}, {load_after[1]:.2f}, {load_after[2]:.2f}: the 2 cores are shared with other "
+        "work, so wall times carry tens of percent of noise; *G upd per CPU-s* (process CPU time, both "
+        "threads) is less sensitive to it.",
+        "",
+        "Random images, random sub-bin jitter, α = 1, the bench geometry of `default_setup`; times are medians "
+        f"of {args.repeats} runs after a warm-up run, the three kernels taking turns (the 162³ row: {reps} "
+        "run(s)). *issue 3*: the kernel the "
+        "reconstruction issue left (pixel-major images, 8 × 8 tiles); *current*: `nlos_lab.reconstruct.kernel`; "
+        "*gather-only*: the current kernel's loops and loads without its arithmetic, the practical ceiling "
+        "(see the script's docstring). *of ceiling*: throughput ÷ the gather-only throughput of the same run. "
+        "*paths in window*: share of (voxel, laser, pixel) paths that land inside the fitted time window.",
+        "",
+        table,
+    ])
+    update_section(SECTION, body)
+    print(f"wrote the section of docs/benchmarks.md in {total:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,360 @@
+"""Backprojection of paired captures: one (laser spot, sensor spot, transient) triple per measurement.
+
+Scanning NLOS setups (a SPAD and a laser scanned over the wall, often confocal: both on the same spot) do
+not record the streak product (every pixel for every laser position) but a list of measurements. For
+measurement n with laser spot L_n and sensor spot S_n, the path through voxel centre s is
+
+    D_n(s) = r1_n + |L_n − s| + |s − S_n| + r4_n,    r1_n = |B − L_n|,  r4_n = |S_n − C|
+
+recorded at ``D/c + jitter_n`` (corrected time = t − jitter, as for streak scans), i.e. at the fractional
+bin position ``x = (D/c + jitter_n − time_start)/time_bin − 0.5`` (0 = centre of bin 0). The voxel receives
+``(r2·r3)^α · I_n(x)``, the transient linearly interpolated between bin centres and 0 outside the window —
+exactly the definition of :mod:`nlos_lab.reconstruct.kernel`, with the pixel index tied to the laser index.
+
+Kernel: the per-measurement constant ``a_n = (r1_n + r4_n)/(c·dt) + (jitter_n − t0)/dt − 0.5 + 1`` is
+computed in float64 and stored in float32 (after the cancellation of the large terms it is a few thousand
+bins at most, so float32 keeps ~1e-4 bin); the spot coordinates are taken relative to the grid's centre so
+float32 distances keep ~0.1 µm. Voxels are processed in tiles of 16 × 16 in (u, v) at one w (``prange`` over
+tiles; neighbours read nearly the same bins), measurements in blocks of :data:`BLOCK` so the rows a block
+reads stay in cache while the tile's voxels use them. Per voxel, the sum over a block's measurements is
+the vectorised inner loop (two square roots, or one for a confocal capture where L_n = S_n, one clamp, two
+gathers), accumulated in float32 (≤ BLOCK terms) and added into a float64 accumulator per voxel. That loop
+lives in a serial function of its own (:func:`_block_sums`): written inside the ``prange`` body, LLVM
+vectorised it about half as well. Indices into a block's rows are 32-bit and loaded without numba's
+negative-index test, which lets LLVM use 32-bit-index gathers.
+
+The images are padded exactly as the streak kernel's (one zero bin in front, two behind), so clamping x
+into [0, T + 1] reads zeros for every path outside the window.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.core.extending import intrinsic
+
+from nlos_lab.errors import InvalidParameterError
+from nlos_lab.geometry import C_M_PER_S, Setup
+from nlos_lab.reconstruct.grid import VoxelGrid
+from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, pad_images, padded_row_stride
+from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, downsample_time
+
+BLOCK = 256
+"""Measurements per cache block of the kernel."""
+
+PAIRED_TILE_U = 16
+PAIRED_TILE_V = 16
+"""Voxels per tile (u × v, one w layer), which share the rows a block of measurements reads."""
+
+MIN_CHUNK = 2048
+"""Fewest measurements per kernel call when a chunk size is asked for (the kernel vectorises over them)."""
+
+
+@intrinsic
+def _load(typingctx, arr, idx):
+    """``arr[idx]`` for a contiguous 1-D array and an index known to be >= 0: no wrap-around test for negative
+    indices, so LLVM can vectorise the loads as 32-bit-index gathers (issue 4's kernel.py has the same helper
+    as ``load_at``; kept separate so this module does not depend on that work in progress)."""
+    if not isinstance(arr, types.Array) or arr.ndim != 1 or not isinstance(idx, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        index = args[1] if args[1].type.width == 64 else builder.sext(args[1], ir.IntType(64))
+        return builder.load(builder.gep(data, [index], inbounds=True))
+
+    return arr.dtype(arr, idx), codegen
+
+
+@numba.njit(nogil=True, fastmath=FASTMATH, cache=True)
+def _block_sums(px, py, pz, lx, ly, lz, ex, ey, ez, a_bins, images, stride, inv, x_max, alpha32, unit_alpha,
+                zero_alpha, confocal, acc):
+    """``acc[q] +=`` the float32 sum over one block of measurements for every voxel q of a tile.
+
+    A function of its own (not inlined into the ``prange`` body) so LLVM vectorises the reduction over the
+    measurements as it does for serial code: inside the parallel loop the same loop ran at half the speed.
+    """
+    stride32 = np.int32(stride)
+    for q in range(px.shape[0]):
+        sx, sy, sz = px[q], py[q], pz[q]
+        s = np.float32(0.0)
+        if confocal and unit_alpha:
+            for n in range(lx.shape[0]):
+                dx = sx - lx[n]
+                dy = sy - ly[n]
+                dz = sz - lz[n]
+                r2 = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+                x = min(max(a_bins[n] + (r2 + r2) * inv, np.float32(0.0)), x_max)
+                k = np.int32(x)
+                f = x - np.float32(k)
+                base = np.int32(n) * stride32 + k
+                lo = _load(images, base)
+                s += (r2 * r2) * (lo + f * (_load(images, base + np.int32(1)) - lo))
+        elif unit_alpha:
+            for n in range(lx.shape[0]):
+                dx = sx - lx[n]
+                dy = sy - ly[n]
+                dz = sz - lz[n]
+                fx = sx - ex[n]
+                fy = sy - ey[n]
+                fz = sz - ez[n]
+                r2 = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+                r3 = np.float32(math.sqrt(fx * fx + fy * fy + fz * fz))
+                x = min(max(a_bins[n] + (r2 + r3) * inv, np.float32(0.0)), x_max)
+                k = np.int32(x)
+                f = x - np.float32(k)
+                base = np.int32(n) * stride32 + k
+                lo = _load(images, base)
+                s += (r2 * r3) * (lo + f * (_load(images, base + np.int32(1)) - lo))
+        else:
+            for n in range(lx.shape[0]):
+                dx = sx - lx[n]
+                dy = sy - ly[n]
+                dz = sz - lz[n]
+                fx = sx - ex[n]
+                fy = sy - ey[n]
+                fz = sz - ez[n]
+                r2 = np.float32(math.sqrt(dx * dx + dy * dy + dz * dz))
+                r3 = np.float32(math.sqrt(fx * fx + fy * fy + fz * fz))
+                x = min(max(a_bins[n] + (r2 + r3) * inv, np.float32(0.0)), x_max)
+                k = np.int32(x)
+                f = x - np.float32(k)
+                base = np.int32(n) * stride32 + k
+                lo = _load(images, base)
+                w = np.float32(1.0) if zero_alpha else (r2 * r3) ** alpha32
+                s += w * (lo + f * (_load(images, base + np.int32(1)) - lo))
+        acc[q] += np.float64(s)
+
+
+@numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)
+def backproject_paired_tiles(heat, origin, axes, voxel_size, shape, lasers, sensors, a_bins, images, stride,
+                             n_bins, inv_c_dt, alpha, confocal, tile_u, tile_v, block):
+    """Add the measurements' contributions to ``heat`` (float64, flat, C order over ``shape``).
+
+    ``origin`` is voxel (0,0,0)'s centre relative to the reference point the float32 ``lasers`` and
+    ``sensors`` (M, 3) are given against; ``a_bins`` (M,) float32 as in the module docstring; ``images``
+    the M padded rows of ``stride`` floats, flat (see :func:`kernel.pad_images`); ``inv_c_dt`` = 1/(c·time_bin).
+    """
+    nu, nv, nw = shape[0], shape[1], shape[2]
+    n_meas = lasers.shape[0]
+    tiles_u = (nu + tile_u - 1) // tile_u
+    tiles_v = (nv + tile_v - 1) // tile_v
+    n_tiles = tiles_u * tiles_v * nw
+    x_max = np.float32(n_bins + PAD_FRONT)
+    inv = np.float32(inv_c_dt)
+    unit_alpha = alpha == 1.0
+    zero_alpha = alpha == 0.0
+    alpha32 = np.float32(alpha)
+    lx = np.ascontiguousarray(lasers[:, 0])
+    ly = np.ascontiguousarray(lasers[:, 1])
+    lz = np.ascontiguousarray(lasers[:, 2])
+    ex = np.ascontiguousarray(sensors[:, 0])
+    ey = np.ascontiguousarray(sensors[:, 1])
+    ez = np.ascontiguousarray(sensors[:, 2])
+    for t in numba.prange(n_tiles):
+        c = t % nw
+        b0 = ((t // nw) % tiles_v) * tile_v
+        a0 = (t // (nw * tiles_v)) * tile_u
+        a_end = min(nu, a0 + tile_u)
+        b_end = min(nv, b0 + tile_v)
+        nt = (a_end - a0) * (b_end - b0)
+        flats = np.empty(nt, dtype=np.int64)
+        px = np.empty(nt, dtype=np.float32)
+        py = np.empty(nt, dtype=np.float32)
+        pz = np.empty(nt, dtype=np.float32)
+        acc = np.empty(nt, dtype=np.float64)
+        q = 0
+        for a in range(a0, a_end):
+            for b in range(b0, b_end):
+                flat = (a * nv + b) * nw + c
+                flats[q] = flat
+                px[q] = np.float32(origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0]
+                                   + c * voxel_size[2] * axes[2, 0])
+                py[q] = np.float32(origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1]
+                                   + c * voxel_size[2] * axes[2, 1])
+                pz[q] = np.float32(origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2]
+                                   + c * voxel_size[2] * axes[2, 2])
+                acc[q] = heat[flat]
+                q += 1
+        # a block of measurements at a time; per voxel the sum over the block's measurements is the
+        # vectorised inner loop (a reduction), and the block's rows stay in cache for the tile's voxels
+        for n0 in range(0, n_meas, block):
+            n1 = min(n_meas, n0 + block)
+            _block_sums(px, py, pz, lx[n0:n1], ly[n0:n1], lz[n0:n1], ex[n0:n1], ey[n0:n1], ez[n0:n1],
+                        a_bins[n0:n1], images[n0 * stride:n1 * stride], stride, inv, x_max, alpha32, unit_alpha,
+                        zero_alpha, confocal, acc)
+        for q in range(nt):
+            heat[flats[q]] = acc[q]
+
+
+def run_paired_kernel(heat: np.ndarray, grid: VoxelGrid, lasers, sensors, r1, r4, jitter_s, padded_images,
+                      n_bins: int, time_start_s: float, time_bin_s: float, alpha: float,
+                      tile_u: int = PAIRED_TILE_U, tile_v: int = PAIRED_TILE_V, block: int = BLOCK) -> None:
+    """Typed front end of :func:`backproject_paired_tiles`; ``heat`` (float64, flat) is updated in place.
+
+    ``padded_images`` is (M, stride) or (M, 1·stride) float32 from :func:`kernel.pad_images`.
+    """
+    lasers = np.asarray(lasers, dtype=np.float64).reshape(-1, 3)
+    sensors = np.asarray(sensors, dtype=np.float64).reshape(-1, 3)
+    ref = grid.origin + 0.5 * (np.asarray(grid.shape) - 1) @ (grid.voxel_size[:, None] * grid.axes)
+    a_bins = ((np.asarray(r1, np.float64) + np.asarray(r4, np.float64)) / (C_M_PER_S * time_bin_s)
+              + (np.asarray(jitter_s, np.float64) - time_start_s) / time_bin_s - 0.5 + PAD_FRONT)
+    confocal = bool(np.array_equal(lasers, sensors))
+    images = np.ascontiguousarray(padded_images, dtype=np.float32).reshape(-1)
+    backproject_paired_tiles(
+        heat, np.ascontiguousarray(grid.origin - ref, dtype=np.float64), np.ascontiguousarray(grid.axes),
+        np.ascontiguousarray(grid.voxel_size), np.asarray(grid.shape, dtype=np.int64),
+        np.ascontiguousarray(lasers - ref, dtype=np.float32), np.ascontiguousarray(sensors - ref, dtype=np.float32),
+        np.ascontiguousarray(a_bins, dtype=np.float32), images, int(padded_row_stride(n_bins)), int(n_bins),
+        1.0 / (C_M_PER_S * time_bin_s), float(alpha), confocal, int(tile_u), int(tile_v), int(block))
+
+
+class PairedBackprojector:
+    """Accumulates the heatmap of ``grid`` from the measurements of a paired ``setup``.
+
+    A paired setup has one sensor spot per laser spot: measurement i is (``setup.laser_spots[i]``,
+    ``setup.wall_pixels[i]``), its corrected transient a (1, T) image. The interface is that of
+    :class:`nlos_lab.reconstruct.backprojection.Backprojector`. Pixel downsampling does not apply (each
+    measurement has its own pair of spots; ``backproject_scan`` ignores ``pixel_factor`` for paired scans);
+    time downsampling sums bins as for streak scans.
+    """
+
+    def __init__(self, setup: Setup, grid: VoxelGrid, *, time_factor: int = 1, alpha: float = 1.0):
+        if not np.isfinite(alpha) or alpha < 0:
+            raise InvalidParameterError(f"alpha must be a finite number >= 0, got {alpha}")
+        if setup.n_pixels != setup.n_positions:
+            raise InvalidParameterError(
+                f"a paired capture needs one sensor spot per laser spot, got {setup.n_positions} laser spots "
+                f"and {setup.n_pixels} sensor spots")
+        self.setup = setup
+        self.grid = grid
+        self.alpha = float(alpha)
+        self.time_factor = check_factor("time downsampling factor", time_factor)
+        self.n_bins = -(-setup.n_bins // self.time_factor)
+        self.time_bin_s = setup.time_bin_s * self.time_factor
+        self.time_start_s = setup.time_start_s
+        self.r1 = setup.r1()
+        self.r4 = setup.r4()
+        self._heat = np.zeros(grid.n_voxels, dtype=np.float64)
+        self.positions_added: list[int] = []
+        self._added: set[int] = set()
+        self.updates = 0
+
+    n_measurements_per_position = 1
+
+    @property
+    def heatmap(self) -> np.ndarray:
+        """The float64 heatmap (nu, nv, nw) so far (a view; do not modify)."""
+        return self._heat.reshape(self.grid.shape)
+
+    def _prepare(self, idx: list[int], images, jitter_s) -> tuple[np.ndarray, np.ndarray]:
+        """Check measurements ``idx`` and their transients (whole arrays at once) → (M, 1, T') float32, jitter."""
+        for i in idx:
+            if not 0 <= i < self.setup.n_positions:
+                raise InvalidParameterError(f"measurement {i} is outside 0..{self.setup.n_positions - 1}")
+            if i in self._added:
+                raise InvalidParameterError(f"measurement {i} was already added to this reconstruction")
+        shape = (1, self.setup.n_bins)
+        if any(np.shape(img) != shape for img in images):
+            q = next(q for q, img in enumerate(images) if np.shape(img) != shape)
+            check_image(idx[q], images[q], shape)                     # raises, naming the measurement
+        stack = np.asarray(images, dtype=np.float32).reshape(len(idx), 1, self.setup.n_bins)
+        if not np.all(np.isfinite(stack)):
+            q = int(np.argwhere(~np.all(np.isfinite(stack), axis=(1, 2)))[0, 0])
+            check_image(idx[q], np.asarray(images[q]), shape)         # raises NonFiniteDataError with the bin
+        jitter = np.asarray(jitter_s, dtype=np.float64)
+        for q in np.flatnonzero(~np.isfinite(jitter)):
+            check_jitter(idx[int(q)], jitter[q])                      # raises
+        if self.time_factor > 1:
+            stack = downsample_time(stack.reshape(len(idx), -1).astype(np.float64),
+                                    self.time_factor).reshape(len(idx), 1, -1)
+        return np.ascontiguousarray(stack, dtype=np.float32), jitter
+
+    def add_position(self, i: int, image, jitter_s: float) -> None:
+        """Backproject measurement ``i``: its corrected (1, T) transient and its jitter (s)."""
+        self.add_positions([i], [image], [jitter_s])
+
+    def add_positions(self, positions: Sequence[int], images, jitter_s, *, chunk: int | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> None:
+        """Backproject several measurements per kernel call (all at once, or ``chunk`` ≥ MIN_CHUNK)."""
+        positions = [int(i) for i in positions]
+        if len(set(positions)) != len(positions):
+            raise InvalidParameterError("the same measurement is listed twice")
+        if len(positions) == 0:
+            return
+        jitter_s = list(jitter_s)
+        if len(images) != len(positions) or len(jitter_s) != len(positions):
+            raise InvalidParameterError("positions, images and jitter_s must have the same length")
+        step = len(positions) if chunk is None else max(MIN_CHUNK, int(chunk))
+        for start in range(0, len(positions), step):
+            idx = positions[start:start + step]
+            stack, jitter = self._prepare(idx, images[start:start + step], jitter_s[start:start + step])
+            run_paired_kernel(self._heat, self.grid, self.setup.laser_spots[idx], self.setup.wall_pixels[idx],
+                              self.r1[idx], self.r4[idx], jitter, pad_images(stack), self.n_bins, self.time_start_s,
+                              self.time_bin_s, self.alpha)
+            self.positions_added.extend(idx)
+            self._added.update(idx)
+            self.updates += self.grid.n_voxels * len(idx)
+            if progress is not None:
+                progress(len(self.positions_added), len(positions))
+
+    def add_scan(self, scan, *, chunk: int | None = None, progress=None) -> None:
+        """Backproject every acquired measurement of the paired ``scan`` not added yet."""
+        todo = [int(i) for i in np.flatnonzero(np.asarray(scan.acquired, dtype=bool)) if int(i) not in self._added]
+        step = len(todo) if chunk is None else max(MIN_CHUNK, int(chunk))
+        done = len(self.positions_added)
+        for start in range(0, len(todo), max(step, 1)):
+            idx = todo[start:start + step]
+            self.add_positions(idx, [scan.corrected_image(i) for i in idx], [scan.jitter_s[i] for i in idx])
+            if progress is not None:
+                progress(len(self.positions_added) - done, len(todo))
+
+
+def capture_search_size_m(setup: Setup, minimum_m: float = 0.40) -> tuple[float, float, float]:
+    """Size (m) of the coarse pass's search cube for a capture: the paper's 40 cm, or the wall area in use.
+
+    Imported captures (y-tal, paired scanners) often use relay walls of a metre or more; the search volume
+    then spans the wall area in use laterally and as far from the wall. For the lab's own bench (laser
+    spots and pixels within 36 cm) it is the paper's 40 cm cube, unchanged.
+    """
+    pts = np.concatenate([setup.laser_spots, setup.wall_pixels])
+    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
+    size = max(float(minimum_m), extent)
+    return (size, size, size)
+
+
+def render_paired(setup: Setup, scene, *, exclude_first_and_last: bool = False) -> np.ndarray:
+    """Noise-free expected counts (N, 1, T) float32 of ``scene`` for a paired ``setup``, by the forward model.
+
+    Measurement n is rendered by :func:`nlos_lab.forward.render_expected` on the bench with the single laser
+    spot L_n and the single sensor spot S_n (third bounce, Lambertian cosines, bin-integrated Gaussian time
+    response). With ``exclude_first_and_last`` the laser and sensor origins are put on the spots
+    themselves, so r1 = r4 = 0: the transient y-tal stores when t_start excludes the first and last bounces.
+    """
+    from nlos_lab.forward import render_expected
+
+    if setup.n_pixels != setup.n_positions:
+        raise InvalidParameterError("render_paired needs a paired setup (one sensor spot per laser spot)")
+    out = np.zeros((setup.n_positions, 1, setup.n_bins), dtype=np.float32)
+    for n in range(setup.n_positions):
+        spot, sensor = setup.laser_spots[n], setup.wall_pixels[n]
+        one = Setup(spot if exclude_first_and_last else setup.laser_origin,
+                    sensor if exclude_first_and_last else setup.camera_origin,
+                    sensor[None, :], spot[None, :], setup.wall_normal, setup.window, fwhm_s=setup.fwhm_s)
+        out[n] = render_expected(one, scene)[0]
+    return out
+
+
+def coarse_search_extent(setup: Setup, coarse_voxel_m: float) -> tuple[tuple[float, float, float], float]:
+    """The coarse pass's search cube (m) and voxel size (m) for ``setup``.
+
+    The cube is :func:`capture_search_size_m`; its voxels are ``coarse_voxel_m`` or wider, so the cube keeps
+    at most the paper's 40 cm / 8 mm = 50 voxels a side (unchanged for the lab's own bench).
+    """
+    size = capture_search_size_m(setup)
+    return size, max(float(coarse_voxel_m), size[0] / 50.0)
