@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from nlos_lab.geometry import Setup
@@ -76,6 +77,9 @@ class LiveReconstruction:
         self._queue.put((int(position), np.array(corrected_image, dtype=np.float32), float(jitter_s)))
 
     def _work(self) -> None:
+        # leave a core to the caller (a GUI's event loop, the sequencer): the live view needs ~0.1 s per
+        # position on one core, far under the seconds a position takes to acquire
+        numba.set_num_threads(max(1, numba.config.NUMBA_NUM_THREADS - 1))
         while True:
             item = self._queue.get()
             if item is _STOP:

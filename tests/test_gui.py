@@ -92,7 +92,7 @@ def test_a_scan_started_from_the_window_completes_and_every_view_updates(qtbot, 
 
 
 def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtbot, window, tmp_path):
-    ready(qtbot, window, tmp_path, n=8, settle_ms=60)
+    ready(qtbot, window, tmp_path, n=16, settle_ms=80)   # ≥ 1 s of scan left after each pause
     rp = window.run_panel
     rp.start_btn.click()
     qtbot.waitUntil(lambda: rp.state == "running", timeout=WAIT_MS)
@@ -102,7 +102,7 @@ def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtb
     assert window.banner.title_is("Scan paused")
     at_pause = window.calibration.count("accepted")
     qtbot.wait(300)                       # paused: nothing is acquired meanwhile
-    assert window.calibration.count("accepted") == at_pause < 8
+    assert window.calibration.count("accepted") == at_pause < 16
     rp.resume_btn.click()
     qtbot.waitUntil(lambda: window._done >= at_pause + 2, timeout=WAIT_MS)
     rp.pause_btn.click()
@@ -110,12 +110,12 @@ def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtb
     rp.abort_btn.click()
     qtbot.waitUntil(lambda: window.last_outcome is not None, timeout=WAIT_MS)
     out = window.last_outcome
-    assert out.state == "aborted" and at_pause + 2 <= out.acquired < 8
+    assert out.state == "aborted" and at_pause + 2 <= out.acquired < 16
     assert window.banner.title_is("Scan aborted") and "--resume" in window.banner.plain_text()
     assert not rp.abort_btn.isEnabled() and not rp.pause_btn.isEnabled()
     qtbot.waitUntil(rp.start_btn.isEnabled, timeout=WAIT_MS)   # once the status read after the scan is done
     scan = read_scan(tmp_path / "tiny.h5")
-    assert scan.acquired.tolist() == [True] * out.acquired + [False] * (8 - out.acquired)
+    assert scan.acquired.tolist() == [True] * out.acquired + [False] * (16 - out.acquired)
     qtbot.waitUntil(lambda: window.calibration.count("accepted") == out.acquired, timeout=WAIT_MS)
     kinds = "\n".join(window.log.toPlainText().splitlines())
     assert "[paused]" in kinds and "[resumed]" in kinds and "[aborted]" in kinds

@@ -468,10 +468,18 @@ class MainWindow(QtWidgets.QMainWindow):
 
     @QtCore.Slot()
     def refresh_views(self) -> None:
-        """Redraw what changed since the last tick (called by the timer in the GUI thread)."""
-        self.streak.render()
-        self.calibration.render()
-        self.recon.render()
+        """Redraw what changed since the last tick (called by the timer in the GUI thread).
+
+        At most one of the heavy views (streak image, calibration plots, reconstruction) is redrawn per tick,
+        taking turns, so one event-loop pass never pays for all of them at once (offscreen, each redraw of
+        those costs 20–40 ms of software rendering).
+        """
+        heavy = (self.streak, self.calibration, self.recon)
+        start = getattr(self, "_next_view", 0)
+        for k in range(len(heavy)):
+            if heavy[(start + k) % len(heavy)].render():
+                self._next_view = (start + k + 1) % len(heavy)
+                break
         self.log.render()
         info = self._scan_info
         if info is not None and self.session.scan_running:
