@@ -89,8 +89,13 @@ def measure(args) -> tuple[list[dict], list[dict], dict]:
     QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     protocol = load_protocol(args.protocol)
     scene = protocol.scene or "patch"
-    idle, busy = [], []
+    idle, busy, bare = [], [], []
     info = {}
+    probe = LatencyProbe()
+    for _ in range(args.runs):          # the machine's own floor: the same timer in an empty event loop
+        probe.start()
+        spin_until(lambda: False, args.idle_s)
+        bare.append(stats_ms(probe.stop()))
     with tempfile.TemporaryDirectory() as tmp:
         win = make_window(output_dir=Path(tmp), refresh_ms=100)
         win.show()
@@ -121,7 +126,7 @@ def measure(args) -> tuple[list[dict], list[dict], dict]:
                          "recon": win.recon.summary.text()})
             print(f"run {run + 1}: idle worst {idle[-1]['worst']:.1f} ms, during scan worst "
                   f"{busy[-1]['worst']:.1f} ms ({outcome.acquired} positions in {wall:.1f} s)", file=sys.stderr)
-        info = {"protocol": protocol.name, "positions": protocol.n_positions, "scene": scene,
+        info = {"bare": bare, "protocol": protocol.name, "positions": protocol.n_positions, "scene": scene,
                 "grid": win.session.live_params, "recon": busy[-1]["recon"]}
         win.close()
     return idle, busy, info
@@ -144,7 +149,8 @@ def main(argv=None) -> int:
     header = ["condition", "runs", "ticks per run", "median lateness (ms)", "p99 (ms)", "worst (ms)",
               "worst of all runs (ms)"]
     rows = []
-    for name, data in (("idle (baseline)", idle), (f"scan + live reconstruction ({info['protocol']})", busy)):
+    for name, data in (("empty event loop, no window (machine floor)", info["bare"]), ("idle window (baseline)", idle),
+                       (f"scan + live reconstruction ({info['protocol']})", busy)):
         rows.append([name, len(data), f"{median_of(data, 'ticks'):.0f}", f"{median_of(data, 'median'):.2f}",
                      f"{median_of(data, 'p99'):.1f}", f"{median_of(data, 'worst'):.1f}",
                      f"{max(r['worst'] for r in data):.1f}"])
@@ -166,7 +172,9 @@ def main(argv=None) -> int:
         table,
         "",
         f"Median worst-case lateness during the scan: {worst:.1f} ms, which {verdict} the target of "
-        f"{TARGET_MS:.0f} ms. Live view after the last run: {info['recon']}",
+        f"{TARGET_MS:.0f} ms; the same timer in an empty event loop on this machine already reaches "
+        f"{median_of(info['bare'], 'worst'):.1f} ms (scheduling of the shared virtual machine). "
+        f"Live view after the last run: {info['recon']}",
     ])
     print(table)
     print(f"\nworst-case lateness during the scan (median of runs): {worst:.1f} ms ({verdict} < {TARGET_MS:.0f} ms)")
