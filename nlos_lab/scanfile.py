@@ -333,17 +333,23 @@ def _finite(path: str, arr: np.ndarray, shape: tuple | None = None) -> np.ndarra
     return arr
 
 
-def open_scan_file(path, swmr: bool = False) -> h5py.File:
-    """Open a scan file for reading, checking it is HDF5 of the right format and version."""
+def check_hdf5_file(path, what: str = "scan file") -> Path:
+    """``path`` as a Path if it is an existing HDF5 file; ScanFileError / NotHDF5Error otherwise."""
     path = Path(path)
     if not path.is_file():
-        raise ScanFileError(f"scan file {str(path)!r} does not exist")
+        raise ScanFileError(f"{what} {str(path)!r} does not exist")
     try:
         is_h5 = h5py.is_hdf5(path)
     except OSError as err:
         raise ScanFileError(f"cannot read {path}: {err}") from err
     if not is_h5:
         raise NotHDF5Error(f"{path} is not an HDF5 file")
+    return path
+
+
+def open_scan_file(path, swmr: bool = False) -> h5py.File:
+    """Open a scan file for reading, checking it is HDF5 of the right format and version."""
+    path = check_hdf5_file(path)
     try:
         h5 = h5py.File(path, "r", swmr=swmr)
     except OSError as err:

@@ -24,9 +24,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error, ScanFileError
+from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, ScanFileError
 from nlos_lab.geometry import C_M_PER_S, DEFAULT_FWHM_S, Setup, TimeWindow
 from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, Scan
+from nlos_lab.scanfile import check_hdf5_file
 
 H_FORMATS = {"UNKNOWN": 0, "T_Sx_Sy": 1, "T_Lx_Ly_Sx_Sy": 2, "T_Si": 3, "T_Li_Si": 4}
 """y-tal's ``HFormat`` values (current numbering). ``T_Si_Li`` is an older name of value 4."""
@@ -46,15 +47,7 @@ class YtalFormatError(FormatError):
 
 def capture_format(path) -> str:
     """``"nlos-lab-scan"`` or ``"y-tal"`` for a capture file; a clear ScanFileError for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise ScanFileError(f"capture file {str(path)!r} does not exist")
-    try:
-        is_h5 = h5py.is_hdf5(path)
-    except OSError as err:
-        raise ScanFileError(f"cannot read {path}: {err}") from err
-    if not is_h5:
-        raise NotHDF5Error(f"{path} is not an HDF5 file")
+    path = check_hdf5_file(path, "capture file")
     try:
         h5 = h5py.File(path, "r")
     except OSError:

@@ -275,9 +275,10 @@ def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, windo
         window.protocol_panel.dry_btn.click()
         qtbot.waitUntil(lambda: "dry run passed" in window.protocol_panel.dry_result.text(), timeout=WAIT_MS)
         d.disconnect_btn.click()
-        qtbot.waitUntil(lambda: not window.session.is_connected and not window.session.device_busy,
-                        timeout=WAIT_MS)
-        assert d.galvo_light.state == "off"
+        # the worker's "disconnected" signal reaches the window through the event queue, after the session
+        # already reads as disconnected: wait for the window to show it
+        qtbot.waitUntil(lambda: not window.session.is_connected and not window.session.device_busy
+                        and d.galvo_light.state == "off" and d.connect_btn.isEnabled(), timeout=WAIT_MS)
     finally:
         rig.stop()
 
