@@ -22,6 +22,7 @@ from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.kernel import run_kernel, time_major_images
 from nlos_lab.reconstruct.measurements import (
+    check_batch,
     check_factor,
     check_image,
     check_jitter,
@@ -85,14 +86,9 @@ class Backprojector:
     def add_positions(self, positions: Sequence[int], images, jitter_s, *,
                       chunk: int | None = None, progress: Callable[[int, int], None] | None = None) -> None:
         """Backproject several positions in one kernel call (or ``chunk`` positions per call)."""
-        positions = [int(i) for i in positions]
-        if len(set(positions)) != len(positions):
-            raise InvalidParameterError("the same laser position is listed twice")
+        positions, jitter_s = check_batch(positions, images, jitter_s, "laser position")
         if len(positions) == 0:
             return
-        jitter_s = list(jitter_s)
-        if len(images) != len(positions) or len(jitter_s) != len(positions):
-            raise InvalidParameterError("positions, images and jitter_s must have the same length")
         step = len(positions) if chunk is None else max(1, int(chunk))
         for start in range(0, len(positions), step):
             idx = positions[start:start + step]

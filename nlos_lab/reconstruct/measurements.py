@@ -102,3 +102,14 @@ def check_jitter(position: int, jitter_s: float) -> float:
         raise NonFiniteDataError(
             f"jitter of laser position {position} is {value}; an acquired position needs a finite jitter (s)")
     return value
+
+
+def check_batch(positions, images, jitter_s, what: str = "laser position") -> tuple[list[int], list[float]]:
+    """Positions (as ints, each once), with as many images and jitters; the jitters as a list."""
+    positions = [int(i) for i in positions]
+    if len(set(positions)) != len(positions):
+        raise InvalidParameterError(f"the same {what} is listed twice")
+    jitter_s = list(jitter_s)
+    if len(images) != len(positions) or len(jitter_s) != len(positions):
+        raise InvalidParameterError("positions, images and jitter_s must have the same length")
+    return positions, jitter_s

@@ -42,7 +42,7 @@ from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, pad_images, padded_row_stride
-from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, downsample_time
+from nlos_lab.reconstruct.measurements import check_batch, check_factor, check_image, check_jitter, downsample_time
 
 BLOCK = 256
 """Measurements per cache block of the kernel."""
@@ -282,14 +282,9 @@ class PairedBackprojector:
     def add_positions(self, positions: Sequence[int], images, jitter_s, *, chunk: int | None = None,
                       progress: Callable[[int, int], None] | None = None) -> None:
         """Backproject several measurements per kernel call (all at once, or ``chunk`` ≥ MIN_CHUNK)."""
-        positions = [int(i) for i in positions]
-        if len(set(positions)) != len(positions):
-            raise InvalidParameterError("the same measurement is listed twice")
+        positions, jitter_s = check_batch(positions, images, jitter_s, "measurement")
         if len(positions) == 0:
             return
-        jitter_s = list(jitter_s)
-        if len(images) != len(positions) or len(jitter_s) != len(positions):
-            raise InvalidParameterError("positions, images and jitter_s must have the same length")
         step = len(positions) if chunk is None else max(MIN_CHUNK, int(chunk))
         for start in range(0, len(positions), step):
             idx = positions[start:start + step]
