@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -102,7 +103,14 @@ def run(args) -> int:
     if outcome.state == "aborted":
         print(f"scan aborted: {summary}", file=sys.stderr)
         return EXIT_ABORTED
-    raise NlosLabError(f"scan failed ({outcome.reason}); {summary} are safe in the file")
+    message = f"scan failed ({outcome.reason}); {summary} are safe in the file"
+    if runner.file_broken:
+        # the HDF5 library cannot close a file whose last write was refused and would crash at exit: say
+        # why and leave at once (everything flushed before the refused write is on disk)
+        print(f"nlos-lab scan: error: {message}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(2)
+    raise NlosLabError(message)
 
 
 def _open(args, protocol, seed):

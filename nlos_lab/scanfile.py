@@ -31,6 +31,7 @@ from nlos_lab.geometry import DEFAULT_FWHM_S, Setup, TimeWindow
 from nlos_lab.scan import EVENT_DTYPE, LAYOUTS, CalibrationSpot, GroundTruth, Scan
 
 FORMAT = "nlos-lab-scan"
+_UNCLOSABLE: list = []      # handles of files whose write was refused (see ScanWriter.close)
 FORMAT_VERSION = 1
 
 # path -> (units or None, required)
@@ -82,6 +83,7 @@ class ScanWriter:
         self._h5 = h5
         self.path = path
         self._lock = lock
+        self._broken = False      # a write was refused (disk full): nothing more is written
 
     @classmethod
     def create(cls, path, setup: Setup, *, protocol: str = "", created: str = "", software_version: str = "",
@@ -187,6 +189,11 @@ class ScanWriter:
         return cls(h5, path, lock)
 
     @property
+    def broken(self) -> bool:
+        """True after a refused write: the HDF5 library can no longer close this file cleanly."""
+        return self._broken
+
+    @property
     def acquired(self) -> np.ndarray:
         return np.asarray(self._h5["streak/acquired"][()], dtype=bool)
 
@@ -206,19 +213,27 @@ class ScanWriter:
         if ds.dtype == np.uint16 and image.dtype != np.uint16:
             if np.any(image < 0) or np.any(image > 65535) or not np.all(np.isfinite(image)):
                 raise MalformedItemError(f"image for position {i} does not fit 16-bit counts")
-        ds[i] = image.astype(ds.dtype)
-        self._h5["calibration/jitter"][i] = float(jitter_s)
-        self._h5["calibration/power"][i] = float(power)
-        self._h5["streak/acquired"][i] = True
-        # the data before the flag: a reader never sees acquired=True without the image
-        ds.flush()
-        for name in ("calibration/jitter", "calibration/power", "streak/acquired"):
-            self._h5[name].flush()
-        self._h5.flush()
+        try:
+            # the data, flushed, before the flag: a reader never sees acquired=True without the image
+            ds[i] = image.astype(ds.dtype)
+            ds.flush()
+            self._h5["calibration/jitter"][i] = float(jitter_s)
+            self._h5["calibration/power"][i] = float(power)
+            for name in ("calibration/jitter", "calibration/power"):
+                self._h5[name].flush()
+            self._h5["streak/acquired"][i] = True
+            self._h5["streak/acquired"].flush()
+            self._h5.flush()
+        except (OSError, RuntimeError) as err:  # disk full, file too large, I/O error (h5py raises either)
+            self._broken = True
+            _UNCLOSABLE.append(ds)      # its handle cannot be released either (see close)
+            reason = " ".join(str(err).split())[:160]
+            raise ScanFileError(f"cannot write position {i} to {self.path} ({reason}); the positions written before "
+                                "are safe in the file: free disk space, then resume the scan") from err
 
     def add_events(self, events) -> None:
         events = np.asarray(events, dtype=EVENT_DTYPE).reshape(-1)
-        if events.size == 0:
+        if events.size == 0 or self._broken:
             return
         ds = self._h5["calibration/events"]
         old = ds.shape[0]
@@ -228,7 +243,13 @@ class ScanWriter:
         self._h5.flush()
 
     def close(self) -> None:
-        if self._h5.id.valid:
+        """Close the file; after a refused write (disk full) the error was already raised: closing then
+        only releases what it can, since HDF5 cannot flush its last metadata either."""
+        if self._broken:
+            # HDF5 cannot flush its last metadata to a file whose write was refused, and closing (or
+            # deallocating) its handles then fails again: keep the handle alive and never close it
+            _UNCLOSABLE.append(self._h5)
+        elif self._h5.id.valid:
             self._h5.close()
         if self._lock is not None:
             _release(self._lock, self.path)

@@ -197,6 +197,11 @@ class ScanRunner:
         self.setup: Setup | None = None
         self.time_axis_s: np.ndarray | None = None
 
+    @property
+    def file_broken(self) -> bool:
+        """A write to the scan file was refused (disk full): see ScanWriter.broken."""
+        return self._writer is not None and self._writer.broken
+
     # control, from any thread ---------------------------------------------------------------------------
     @property
     def state(self) -> str:
