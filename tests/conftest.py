@@ -20,3 +20,15 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "hardware" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture()
+def window(qtbot, tmp_path):
+    """The bench window, shown offscreen (GUI tests); Qt is imported only by the tests that use it."""
+    from ui.app import make_window
+
+    win = make_window(output_dir=tmp_path, refresh_ms=40)
+    qtbot.addWidget(win)
+    win.show()
+    yield win
+    win.close()

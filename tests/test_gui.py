@@ -28,14 +28,6 @@ scene = "patch"
 WAIT_MS = 30_000
 
 
-@pytest.fixture()
-def window(qtbot, tmp_path):
-    win = make_window(output_dir=tmp_path, refresh_ms=40)
-    qtbot.addWidget(win)
-    win.show()
-    yield win
-    win.close()
-
 
 def protocol_file(tmp_path, n=6, name="tiny.toml"):
     path = tmp_path / name

@@ -7,7 +7,6 @@ from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
 from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.scenes import make_scene
 from nlos_lab.simulate import simulate_scan
-from ui.app import make_window
 
 pytest.importorskip("pytestqt")
 WAIT_MS = 30_000
@@ -19,14 +18,6 @@ def scan_file(tmp_path_factory):
     write_scan(path, simulate_scan(make_scene("patch"), n_positions=4, seed=2))
     return path
 
-
-@pytest.fixture()
-def window(qtbot, tmp_path):
-    win = make_window(output_dir=tmp_path, refresh_ms=40)
-    qtbot.addWidget(win)
-    win.show()
-    yield win
-    win.close()
 
 
 def test_open_a_scan_file_shows_its_images_calibration_and_a_reconstruction(qtbot, window, scan_file):

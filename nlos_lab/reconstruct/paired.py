@@ -300,14 +300,9 @@ class PairedBackprojector:
 
     def add_scan(self, scan, *, chunk: int | None = None, progress=None) -> None:
         """Backproject every acquired measurement of the paired ``scan`` not added yet."""
-        todo = [int(i) for i in np.flatnonzero(np.asarray(scan.acquired, dtype=bool)) if int(i) not in self._added]
-        step = len(todo) if chunk is None else max(MIN_CHUNK, int(chunk))
-        done = len(self.positions_added)
-        for start in range(0, len(todo), max(step, 1)):
-            idx = todo[start:start + step]
-            self.add_positions(idx, [scan.corrected_image(i) for i in idx], [scan.jitter_s[i] for i in idx])
-            if progress is not None:
-                progress(len(self.positions_added) - done, len(todo))
+        from nlos_lab.reconstruct.backprojection import add_scan_in_chunks
+
+        add_scan_in_chunks(self, scan, chunk=chunk, progress=progress, min_chunk=MIN_CHUNK)
 
 
 def capture_search_size_m(setup: Setup, minimum_m: float = 0.40) -> tuple[float, float, float]:
