@@ -1,14 +1,22 @@
-"""Throughput of the backprojection kernel, against the issue-3 kernel and a gather-only ceiling.
+"""Throughput of the backprojection kernels, against the issue-3 kernel and each kernel's load-only ceiling.
 
-Three kernels run on the same random images and grid, in the same process, one after the other:
+The kernels run on the same random images and grid, in the same process, taking turns:
 
 * **issue 3**: the kernel as the reconstruction issue left it (``bench/_kernel_issue3.py``), the baseline;
-* **current**: ``nlos_lab.reconstruct.kernel`` (time-major images, 16 × 16 tiles, 32-bit index loads);
-* **gather-only**: the current kernel's loops, tiles and loads with the arithmetic taken out: the
-  per-voxel bin offsets are truncated to integers once per tile, and the inner loop only adds them,
-  clamps, loads bins k and k + 1 of the pixel and sums the two loads (no interpolation, no weights, no
-  float-to-int conversion). It reads the same image elements (to within one bin) in the same order, so it
-  is the practical ceiling of this memory-access pattern on this machine.
+* **gather**: ``nlos_lab.reconstruct.kernel.backproject_tiles`` (time-major images, 16 × 16 tiles, 32-bit
+  index gathers), the kernel for CPUs without AVX-512;
+* **gather-only**: the gather kernel's loops, tiles and loads with the arithmetic taken out: the per-voxel
+  bin offsets are truncated to integers once per tile, and the inner loop only adds them, clamps, loads
+  bins k and k + 1 of the pixel and sums the two loads (no interpolation, no weights, no float-to-int
+  conversion). It reads the same image elements (to within one bin) in the same order: the practical
+  ceiling of that access pattern;
+* **window**: ``nlos_lab.reconstruct.window_kernel`` (what runs on AVX-512 CPUs, this machine included):
+  groups of 16 voxels, a 32-bin window of each pixel row loaded and looked up in registers;
+* **window load-only**: the window kernel's loops and loads (per-pixel offsets and weights, the two window
+  loads) combined with bitwise ORs instead of the lookups and arithmetic: that kernel's ceiling.
+
+Each kernel reads the images in its own layout, made before timing (as ``PreparedScan`` and
+``Backprojector`` build them for the selected kernel).
 
 Cases: the paper's measurement size (60 positions × 672 pixels × 512 bins of 2 ps) with a voxel count
 that runs in about a second, and Arellano et al.'s mannequin size (162³ voxels × 59 positions × 336
@@ -43,8 +51,10 @@ from _report import machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import C_M_PER_S, default_setup, fit_time_window  # noqa: E402
 from nlos_lab.reconstruct import kernel as K  # noqa: E402
+from nlos_lab.reconstruct import window_kernel as W  # noqa: E402
 from nlos_lab.reconstruct.grid import VoxelGrid  # noqa: E402
 from nlos_lab.reconstruct.kernel import all_tiles, load_at, tile_terms  # noqa: E402
+from nlos_lab.reconstruct.simd import avx512_available  # noqa: E402
 
 SECTION = "Backprojection kernel (bench/backprojection.py)"
 
@@ -52,7 +62,7 @@ SECTION = "Backprojection kernel (bench/backprojection.py)"
 @numba.njit(parallel=True, nogil=True, fastmath=K.FASTMATH, cache=True)
 def gather_only_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
                       images, stride, n_bins, inv_c_dt, alpha, tiles, tile_u, tile_v):
-    """The current kernel's loops and loads, without its arithmetic (see the module docstring)."""
+    """The gather kernel's loops and loads, without its arithmetic (see the module docstring)."""
     n_las = laser_spots.shape[0]
     row = np.int32(stride)
     k_max = np.int32(n_bins + K.PAD_FRONT)
@@ -98,6 +108,7 @@ class Problem:
         self.r4 = np.linalg.norm(self.pixels - self.setup.camera_origin, axis=1)
         self.padded = K.pad_images(self.images)
         self.time_major = K.time_major_images(self.images)
+        self.windows = W.window_images(self.images)
 
     def slab(self, n_layers: int) -> VoxelGrid:
         g = self.grid
@@ -121,17 +132,24 @@ class Problem:
     def run(self, kind: str, grid) -> None:
         s = self.setup
         heat = np.zeros(grid.n_voxels)
+        args = K.kernel_args(grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
+                             s.time_start_s, s.time_bin_s)
+        inv_c_dt = 1.0 / (C_M_PER_S * s.time_bin_s)
         if kind == "issue 3":
             run_baseline(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.padded,
                          s.n_bins, s.time_start_s, s.time_bin_s, 1.0)
-        elif kind == "current":
-            K.run_kernel(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.time_major,
-                         s.n_bins, s.time_start_s, s.time_bin_s, 1.0, time_major=True)
-        else:
-            args = K.kernel_args(grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
-                                 s.time_start_s, s.time_bin_s)
+        elif kind in ("gather", "window"):
+            K.run_kernel(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
+                         self.windows if kind == "window" else self.time_major, s.n_bins, s.time_start_s,
+                         s.time_bin_s, 1.0, layout="window" if kind == "window" else "time-major", kernel=kind)
+        elif kind == "gather-only":
             gather_only_tiles(heat, *args, self.time_major, K.time_major_stride(s.n_pixels), s.n_bins,
-                              1.0 / (C_M_PER_S * s.time_bin_s), 1.0, all_tiles(grid.shape), K.TILE_U, K.TILE_V)
+                              inv_c_dt, 1.0, all_tiles(grid.shape), K.TILE_U, K.TILE_V)
+        elif kind == "window load-only":
+            W.backproject_windows_load_only(heat, *args, self.windows, W.window_row(s.n_bins), s.n_bins, inv_c_dt, 1.0,
+                                            all_tiles(grid.shape), K.TILE_U, K.TILE_V, W.CHUNK_PIXELS)
+        else:
+            raise ValueError(kind)
 
 
 def timed(fn, repeats: int, warmup: int = 1) -> tuple[float, float, list[float]]:
@@ -170,42 +188,52 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true", help="time the whole 162³ grid once (about a minute)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
     args = ap.parse_args(argv)
+    window = avx512_available()
+    if not window:
+        print("no AVX-512F on this CPU: the window kernel is not measured", flush=True)
     t_start = time.perf_counter()
     load_before = os.getloadavg()
     rows = []
 
     paper = Problem(60, 672, 512, args.side, 3e-3)
     up = paper.updates(paper.grid)
-    kinds = ("issue 3", "current", "gather-only")
+    kinds = ["issue 3", "gather", "gather-only"] + (["window", "window load-only"] if window else [])
+    ceiling_of = {"gather": "gather-only", "gather-only": "gather-only", "window": "window load-only",
+                  "window load-only": "window load-only"}
     # round robin (each repeat runs every kernel once), so that load from other work hits them alike
     results = timed_round_robin({k: (lambda k=k: paper.run(k, paper.grid)) for k in kinds}, args.repeats)
     for kind, (wall, cpu, all_wall) in results.items():
-        print(f"{kind:12s} {wall:.3f} s  {up / wall / 1e9:.2f} G/s  (cpu {cpu:.3f} s; runs "
+        print(f"{kind:17s} {wall:.3f} s  {up / wall / 1e9:.2f} G/s  (cpu {cpu:.3f} s; runs "
               f"{', '.join(f'{w:.2f}' for w in all_wall)})", flush=True)
-    ceiling = up / results["gather-only"][0]
     base = up / results["issue 3"][0]
     share = paper.share_in_window()
     shape = "×".join(map(str, paper.grid.shape))
     for kind, (wall, cpu, _) in results.items():
         rate = up / wall
+        ceiling = f"{rate / (up / results[ceiling_of[kind]][0]):.0%}" if kind in ceiling_of else "—"
         rows.append([f"60 × 672 × 512, {shape} voxels of 3 mm", kind, f"{wall:.3f}", f"{up / 1e9:.2f}",
-                     f"{rate / 1e9:.2f}", f"{up / cpu / 1e9:.2f}", f"{rate / ceiling:.0%}", f"{rate / base:.2f}",
+                     f"{rate / 1e9:.2f}", f"{up / cpu / 1e9:.2f}", ceiling, f"{rate / base:.2f}",
                      f"{share:.0%}", "measured"])
 
     big = Problem(59, 336, 512, 162, 1e-3, seed=2)
     n_layers = big.grid.shape[2] if args.full else args.slab
     sub = big.slab(n_layers)
     reps = 1 if args.full else max(1, min(args.repeats, 3))
-    wall, cpu, all_wall = timed(lambda: big.run("current", sub), reps, warmup=0 if args.full else 1)
     full_up = big.updates(big.grid)
     scale = big.grid.shape[2] / n_layers
-    est = wall * scale
     how = ("measured (whole grid, 1 run)" if args.full
            else f"extrapolated: {n_layers} of 162 w-layers timed × {scale:.2f}")
-    print(f"162³ × 59 × 336 × 512: {how}: {est:.1f} s ({full_up / est / 1e9:.2f} G/s)", flush=True)
-    rows.append(["162³ × 59 × 336 × 512, 1 mm voxels", "current", f"{est:.1f}", f"{full_up / 1e9:.1f}",
-                 f"{full_up / est / 1e9:.2f}", f"{big.updates(sub) / cpu / 1e9:.2f}", "—", "—",
-                 f"{big.share_in_window():.0%}", how])
+    big_kinds = ["window", "gather"] if window else ["gather"]
+    big_results = timed_round_robin({k: (lambda k=k: big.run(k, sub)) for k in big_kinds}, reps) if not args.full \
+        else {k: timed(lambda k=k: big.run(k, sub), 1, warmup=0) for k in big_kinds}
+    for kind in big_kinds:
+        wall, cpu, _ = big_results[kind]
+        est = wall * scale
+        print(f"162³ × 59 × 336 × 512, {kind}: {how}: {est:.1f} s ({full_up / est / 1e9:.2f} G/s)", flush=True)
+        rows.append(["162³ × 59 × 336 × 512, 1 mm voxels", kind, f"{est:.1f}", f"{full_up / 1e9:.1f}",
+                     f"{full_up / est / 1e9:.2f}", f"{big.updates(sub) / cpu / 1e9:.2f}", "—",
+                     f"{big_results['gather'][0] / wall:.2f} × gather" if kind == "window" else "—",
+                     f"{big.share_in_window():.0%}", how])
     load_after = os.getloadavg()
     total = time.perf_counter() - t_start
     header = ["case", "kernel", "time s", "G updates", "G upd/s", "G upd per CPU-s", "of ceiling",
@@ -223,12 +251,15 @@ def main(argv=None) -> int:
         "threads) is less sensitive to it.",
         "",
         "Random images, random sub-bin jitter, α = 1, the bench geometry of `default_setup`; times are medians "
-        f"of {args.repeats} runs after a warm-up run, the three kernels taking turns (the 162³ row: {reps} "
-        "run(s)). *issue 3*: the kernel the "
-        "reconstruction issue left (pixel-major images, 8 × 8 tiles); *current*: `nlos_lab.reconstruct.kernel`; "
-        "*gather-only*: the current kernel's loops and loads without its arithmetic, the practical ceiling "
-        "(see the script's docstring). *of ceiling*: throughput ÷ the gather-only throughput of the same run. "
-        "*paths in window*: share of (voxel, laser, pixel) paths that land inside the fitted time window.",
+        f"of {args.repeats} runs after a warm-up run, the kernels taking turns (the 162³ rows: {reps} "
+        "run(s)). *issue 3*: the kernel the reconstruction issue left (pixel-major images, 8 × 8 tiles); "
+        "*gather*: `kernel.backproject_tiles`, the kernel of CPUs without AVX-512; *gather-only*: its loops and "
+        "loads without its arithmetic; *window*: `window_kernel`, what runs on this machine (16-voxel groups, "
+        "a 32-bin window per pixel row looked up in registers); *window load-only*: its loops and loads with "
+        "bitwise ORs instead of the lookups and arithmetic (see the script's docstring). *of ceiling*: "
+        "throughput ÷ that of the kernel's own load-only variant in the same run. *paths in window*: share of "
+        "(voxel, laser, pixel) paths that land inside the fitted time window (the window kernel skips pixels "
+        "whose 32-bin window holds only padding).",
         "",
         table,
     ])

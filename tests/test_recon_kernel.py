@@ -15,6 +15,8 @@ from nlos_lab.reconstruct.reference import reference_backprojection
 from nlos_lab.reconstruct.synthetic import point_images, point_scan
 from nlos_lab.scan import CalibrationSpot, Scan
 
+pytestmark = pytest.mark.usefixtures("each_kernel")   # every test on each kernel (conftest)
+
 RTOL = 2e-5      # relative to the heatmap's maximum
 
 

@@ -50,6 +50,7 @@ def _scan(rng):
                 calibration_spot=spot)
 
 
+@pytest.mark.usefixtures("each_kernel")
 @pytest.mark.parametrize("factors", [(1, 1), (3, 2)])
 def test_prepared_scan_backprojects_like_the_backprojector_and_the_reference(factors):
     """Same heatmap as Backprojector (float64 rounding) and as the reference definition (float32 level)."""

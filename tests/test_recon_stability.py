@@ -19,6 +19,8 @@ from nlos_lab.reconstruct.surfaces import extract_surface
 from nlos_lab.reconstruct.synthetic import point_scan
 from nlos_lab.scan import Scan
 
+pytestmark = pytest.mark.usefixtures("each_kernel")   # every test on each kernel (conftest)
+
 BOX = [-0.02, 0.02, -0.02, 0.02, 0.23, 0.27]
 
 

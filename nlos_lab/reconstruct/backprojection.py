@@ -20,7 +20,7 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import run_kernel, time_major_images
+from nlos_lab.reconstruct.kernel import kernel_layout, layout_images, run_kernel
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_factor,
@@ -94,9 +94,10 @@ class Backprojector:
             idx = positions[start:start + step]
             prepared = [self._prepare(i, images[start + q], jitter_s[start + q]) for q, i in enumerate(idx)]
             stack = np.stack([p[0] for p in prepared]).astype(np.float32)
+            layout = kernel_layout()
             run_kernel(self._heat, self.grid, self.setup.laser_spots[idx], self.r1[idx],
-                       [p[1] for p in prepared], self.groups.wall_points, self.groups.r4, time_major_images(stack),
-                       self.n_bins, self.time_start_s, self.time_bin_s, self.alpha, time_major=True)
+                       [p[1] for p in prepared], self.groups.wall_points, self.groups.r4, layout_images(stack, layout),
+                       self.n_bins, self.time_start_s, self.time_bin_s, self.alpha, layout=layout)
             self.positions_added.extend(idx)
             self._added.update(idx)
             self.updates += self.grid.n_voxels * len(idx) * self.groups.n_groups

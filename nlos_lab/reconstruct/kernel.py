@@ -47,6 +47,7 @@ the same loads and no arithmetic (the practical ceiling).
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
@@ -271,24 +272,82 @@ def kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s: float
             np.ascontiguousarray(r4, dtype=np.float64))
 
 
-def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, padded_images, n_bins: int,
-               time_start_s: float, time_bin_s: float, alpha: float, tile_u: int = TILE_U,
-               tile_v: int = TILE_V, *, time_major: bool = False, tiles: np.ndarray | None = None) -> None:
-    """Typed front end of :func:`backproject_tiles`; ``heat`` (float64, flat) is updated in place.
+KERNEL_ENV = "NLOS_KERNEL"     # "window", "gather" or unset (window where the CPU has AVX-512F)
+KERNELS = ("window", "gather")
 
-    ``padded_images``: pixel-major from :func:`pad_images` (converted here), or with ``time_major=True``
-    already from :func:`time_major_images` (what the streaming callers pass, saving the conversion).
+
+def selected_kernel(requested: str | None = None) -> str:
+    """Which backprojection kernel runs: ``requested``, else $NLOS_KERNEL, else the window kernel
+    (:mod:`window_kernel`) on CPUs with AVX-512F and this module's gather kernel elsewhere."""
+    from nlos_lab.reconstruct.simd import avx512_available
+
+    name = requested if requested is not None else (os.environ.get(KERNEL_ENV) or None)
+    if name is None:
+        return "window" if avx512_available() else "gather"
+    if name not in KERNELS:
+        raise ValueError(f"unknown backprojection kernel {name!r} (from {'the call' if requested else KERNEL_ENV}); "
+                         f"allowed: {', '.join(KERNELS)}")
+    if name == "window" and not avx512_available():
+        raise ValueError("the window kernel needs a CPU with AVX-512F, which numba does not see here; "
+                         f"use the gather kernel ({KERNEL_ENV}=gather)")
+    return name
+
+
+LAYOUTS = ("pixel-major", "time-major", "window")
+
+
+def kernel_layout(kernel: str | None = None) -> str:
+    """The image layout the selected kernel reads: "window" (:func:`window_kernel.window_images`) or
+    "time-major" (:func:`time_major_images`); callers that prepare images build them in it."""
+    return "window" if selected_kernel(kernel) == "window" else "time-major"
+
+
+def layout_images(images: np.ndarray, layout: str) -> np.ndarray:
+    """(N, P, T) images → float32 in ``layout`` ("time-major" or "window")."""
+    if layout == "window":
+        from nlos_lab.reconstruct.window_kernel import window_images
+
+        return window_images(images)
+    if layout == "time-major":
+        return time_major_images(images)
+    raise ValueError(f"unknown image layout {layout!r}; allowed: time-major, window")
+
+
+def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, images, n_bins: int,
+               time_start_s: float, time_bin_s: float, alpha: float, tile_u: int = TILE_U,
+               tile_v: int = TILE_V, *, layout: str = "pixel-major", tiles: np.ndarray | None = None,
+               kernel: str | None = None) -> int:
+    """Typed front end of the backprojection kernels; ``heat`` (float64, flat) is updated in place.
+
+    ``images`` in ``layout``: "pixel-major" (:func:`pad_images`), "time-major" (:func:`time_major_images`) or
+    "window" (:func:`window_kernel.window_images`); images not in the selected kernel's layout
+    (:func:`kernel_layout`) are converted here, so callers that backproject often prepare them in it.
     ``tiles``: only these tiles (see :func:`all_tiles`; default every tile of the grid).
+    ``kernel``: see :func:`selected_kernel`. Returns the number of (voxel group, laser) pairs the window
+    kernel summed without its window (0 for the gather kernel).
     """
+    from nlos_lab.reconstruct import window_kernel as W
+
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown image layout {layout!r}; allowed: {', '.join(LAYOUTS)}")
     n_pix = int(np.asarray(pixels).shape[0])
     stride = time_major_stride(n_pix)
-    if time_rows_too_large(n_bins, stride):
+    if time_rows_too_large(n_bins, stride) or n_pix * W.window_row(n_bins) > INDEX_LIMIT:
         raise ValueError(f"images of {n_pix} pixels × {n_bins} bins exceed the kernel's 32-bit indices")
-    images = padded_images if time_major else time_major_from_padded(padded_images, n_pix, n_bins)
-    backproject_tiles(heat, *kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s),
-                      images, int(stride), int(n_bins), 1.0 / (C_M_PER_S * time_bin_s), float(alpha),
-                      all_tiles(grid.shape, tile_u, tile_v) if tiles is None else np.ascontiguousarray(tiles, np.int64),
+    geometry = kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s)
+    tiles = all_tiles(grid.shape, tile_u, tile_v) if tiles is None else np.ascontiguousarray(tiles, np.int64)
+    inv_c_dt = 1.0 / (C_M_PER_S * time_bin_s)
+    if layout == "pixel-major":
+        images, layout = time_major_from_padded(images, n_pix, n_bins), "time-major"
+    if selected_kernel(kernel) == "window":
+        rows = images if layout == "window" else W.windows_from_time_major(images, n_pix, n_bins)
+        return int(W.backproject_windows(heat, *geometry, rows, int(W.window_row(n_bins)), int(n_bins), inv_c_dt,
+                                         float(alpha), tiles, int(tile_u), int(tile_v), int(W.CHUNK_PIXELS)))
+    if layout == "window":
+        images = W.time_major_from_windows(images, n_pix, n_bins)
+    backproject_tiles(heat, *geometry, images, int(stride), int(n_bins), inv_c_dt, float(alpha), tiles,
                       int(tile_u), int(tile_v))
+    return 0
 
 
 def time_rows_too_large(n_bins: int, stride: int) -> bool:

@@ -11,7 +11,8 @@ What a reconstruction allocates beyond the scan's own data (which is already in 
 * the measurements made ready for the kernel (:class:`PreparedScan`: 4 bytes per position, pixel group and
   padded time bin): for the fine pass over the full grid only one chunk of ``chunk_positions`` positions
   at a time (positions are streamed), for the coarse pass (downsampled, small) and for the adaptive
-  refinement (which backprojects them once per level) all positions;
+  refinement (which backprojects them once per level) all positions (in the window kernel's layout, with
+  its wide zero padding, about 1.1 times the time-major size);
 * per position being prepared: its corrected float32 image and float64 grouped copies;
 * the coarse pass's volume, which the result keeps, while the fine pass runs.
 
@@ -27,7 +28,8 @@ import os
 from dataclasses import dataclass, field
 
 from nlos_lab.errors import MemoryBudgetError
-from nlos_lab.reconstruct.kernel import time_major_rows, time_major_stride
+from nlos_lab.reconstruct.kernel import kernel_layout, time_major_rows, time_major_stride
+from nlos_lab.reconstruct.window_kernel import window_row
 
 BYTES_PER_VOXEL = 64          # float64 stages and temporaries per voxel: 56–60 measured (module docstring)
 KERNEL_SCRATCH_BYTES = 64 << 20   # per-thread tile terms, numba runtime, small arrays: a fixed allowance
@@ -52,7 +54,10 @@ def gb(n_bytes: float) -> str:
 
 
 def prepared_bytes(n_positions: int, n_groups: int, n_bins: int) -> int:
-    """Bytes of :class:`PreparedScan` for ``n_positions`` positions of ``n_groups`` pixel groups × ``n_bins``."""
+    """Bytes of :class:`PreparedScan` for ``n_positions`` positions of ``n_groups`` pixel groups × ``n_bins``,
+    in the selected kernel's layout."""
+    if kernel_layout() == "window":
+        return 4 * int(n_positions) * int(n_groups) * window_row(int(n_bins))
     return 4 * int(n_positions) * time_major_rows(int(n_bins)) * time_major_stride(int(n_groups))
 
 

@@ -2,7 +2,8 @@
 
 :class:`PreparedScan` holds the acquired positions of a scan corrected (background, flat field, power:
 ``Scan.corrected_image``), with the calibration-spot pixels dropped, pixels grouped and time bins summed
-as in :mod:`measurements`, laid out time-major and zero padded as :mod:`kernel` reads them, in float32.
+as in :mod:`measurements`, laid out and zero padded as the selected kernel reads them (:func:`kernel.kernel_layout`:
+time-major for the gather kernel, pixel-major rows with wide padding for the window kernel), in float32.
 It is built one position at a time, so building it needs the stack itself (≈ the raw data's size,
 4 bytes per pixel group and bin) plus one position's working copies, whatever the number of positions.
 
@@ -21,17 +22,20 @@ from nlos_lab.reconstruct.kernel import (
     PAD_FRONT,
     TILE_U,
     TILE_V,
+    kernel_layout,
     run_kernel,
     time_major_rows,
     time_major_stride,
 )
 from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, pixel_groups
+from nlos_lab.reconstruct.window_kernel import EXTRA, window_row
 
 
 @numba.njit(nogil=True, cache=True)
-def group_into(image, members, starts, counts, time_factor, out, stride):
-    """Sum ``image`` (P, T) over each group's member pixels and over ``time_factor`` bins, into the
-    time-major ``out`` (rows × stride, row = output bin + PAD_FRONT), in float64 rounded to float32.
+def group_into(image, members, starts, counts, time_factor, out, t_step, g_step, offset):
+    """Sum ``image`` (P, T) over each group's member pixels and over ``time_factor`` bins, into ``out`` at
+    ``offset + (output bin + PAD_FRONT)·t_step + group·g_step`` (time-major: t_step = row stride, g_step = 1;
+    window layout: t_step = 1, g_step = row length), in float64 rounded to float32.
 
     Same additions in the same order as ``PixelGroups.apply`` then ``downsample_time`` (members first, in
     float64, then the bins of an output bin), so the values equal what :class:`Backprojector` feeds the kernel.
@@ -47,7 +51,7 @@ def group_into(image, members, starts, counts, time_factor, out, stride):
                 for m in range(m0, m0 + counts[g]):
                     s += np.float64(image[members[m], b])
                 acc += s
-            out[(t + PAD_FRONT) * stride + g] = np.float32(acc)
+            out[offset + (t + PAD_FRONT) * t_step + g * g_step] = np.float32(acc)
 
 
 class PreparedScan:
@@ -65,9 +69,14 @@ class PreparedScan:
         self.time_bin_s = setup.time_bin_s * self.time_factor
         self.time_start_s = setup.time_start_s
         n_groups = self.groups.n_groups
-        self.stride = time_major_stride(n_groups)
-        rows = time_major_rows(self.n_bins)
-        self.images = np.zeros((len(self.positions), rows * self.stride), dtype=np.float32)
+        self.layout = kernel_layout()
+        if self.layout == "window":
+            row = window_row(self.n_bins)
+            size, steps = n_groups * row, (1, row, EXTRA)
+        else:
+            stride = time_major_stride(n_groups)
+            size, steps = time_major_rows(self.n_bins) * stride, (stride, 1, 0)
+        self.images = np.zeros((len(self.positions), size), dtype=np.float32)
         members = np.ascontiguousarray(np.concatenate(self.groups.members), dtype=np.int64)
         counts = np.array([len(m) for m in self.groups.members], dtype=np.int64)
         starts = np.ascontiguousarray(np.cumsum(counts) - counts)
@@ -76,7 +85,7 @@ class PreparedScan:
             img = check_image(i, scan.corrected_image(i), (setup.n_pixels, setup.n_bins))
             self.jitter_s[q] = check_jitter(i, scan.jitter_s[i])
             group_into(np.ascontiguousarray(img, dtype=np.float32), members, starts, counts, self.time_factor,
-                       self.images[q], self.stride)
+                       self.images[q], *steps)
         self.laser_spots = setup.laser_spots[self.positions]
         self.r1 = setup.r1()[self.positions]
 
@@ -100,6 +109,6 @@ class PreparedScan:
             sl = slice(start, min(n, start + step))
             run_kernel(heat, grid, self.laser_spots[sl], self.r1[sl], self.jitter_s[sl], self.groups.wall_points,
                        self.groups.r4, self.images[sl], self.n_bins, self.time_start_s, self.time_bin_s, alpha,
-                       tile_u, tile_v, time_major=True, tiles=tiles)
+                       tile_u, tile_v, layout=self.layout, tiles=tiles)
             if progress is not None:
                 progress(sl.stop, n)
