@@ -8,8 +8,10 @@ lasers at once, tiles cut at the grid's edge, a subset of tiles, and the choice 
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from nlos_lab.geometry import default_setup, fit_time_window
+from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
 from nlos_lab.reconstruct import kernel as K
 from nlos_lab.reconstruct import window_kernel as W
 from nlos_lab.reconstruct.grid import VoxelGrid
@@ -153,6 +155,33 @@ def test_images_in_any_layout_give_the_same_heatmap(given, kernel):
                      setup.n_bins, setup.time_start_s, setup.time_bin_s, 1.0, layout=layout, kernel=kernel)
         heats.append(heat)
     assert np.array_equal(heats[0], heats[1]) and heats[0].any()
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(voxel_mm=st.floats(1.0, 30.0), bin_ps=st.floats(0.5, 8.0), tilt_deg=st.floats(-40.0, 40.0),
+       depth_m=st.floats(0.12, 0.6), window_shift_bins=st.integers(-150, 150), alpha=st.sampled_from([1.0, 0.0, 1.5]),
+       seed=st.integers(0, 2**16))
+def test_window_kernel_equals_the_gather_kernel_on_random_geometry(voxel_mm, bin_ps, tilt_deg, depth_m,
+                                                                   window_shift_bins, alpha, seed):
+    """Any voxel size against any bin width (window lookups, gathered steps or both), tilted grids, a time
+    window shifted so that paths fall before, inside or after it: the window kernel computes the gather
+    kernel's heatmap to float32 rounding. A lane read from the wrong bin of its window would show here."""
+    rng = np.random.default_rng(seed)
+    n_bins = 96
+    setup = default_setup(n_positions=5, n_pixels=20, n_bins=n_bins, time_bin_s=bin_ps * 1e-12)
+    setup, _ = fit_time_window(setup, np.array([[0.0, 0.0, depth_m]]), margin_bins=30)
+    w = setup.window
+    setup = setup.with_window(TimeWindow(w.time_start_s + window_shift_bins * w.time_bin_s, w.time_bin_s, w.n_bins))
+    images = rng.random((5, 20, n_bins)).astype(np.float32)
+    jitter = rng.normal(0, 2 * setup.time_bin_s, 5)
+    t = np.radians(tilt_deg)
+    axes = np.array([[np.cos(t), 0, -np.sin(t)], [0, 1, 0], [np.sin(t), 0, np.cos(t)]])
+    v = voxel_mm * 1e-3
+    grid = VoxelGrid(origin=[-3 * v, -2.5 * v, depth_m], axes=axes, voxel_size=[v, 0.8 * v, v], shape=(7, 6, 3))
+    win, _ = run(setup, grid, images, jitter, alpha)
+    gather, _ = run(setup, grid, images, jitter, alpha, kernel="gather")
+    scale = max(float(np.abs(gather).max()), 1e-30)
+    np.testing.assert_allclose(win / scale, gather / scale, rtol=0, atol=RTOL)
 
 
 def test_kernel_choice(monkeypatch):
