@@ -10,6 +10,7 @@ from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, N
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.reconstruct import ReconParams, read_reconstruction, reconstruct, write_reconstruction
 from nlos_lab.reconstruct.cli import parse_args, run
+from nlos_lab.reconstruct.kernel import selected_kernel
 from nlos_lab.reconstruct.ply import read_ply, write_ply
 from nlos_lab.reconstruct.synthetic import point_scan
 from nlos_lab.scanfile import write_scan
@@ -104,6 +105,8 @@ def test_cli_reconstructs_a_point(scan_path, tmp_path, capsys):
     assert "backprojection" in captured.out and "fine pass" in captured.err
     rec = read_reconstruction(out)
     assert rec.parameters["voxel_size_m"] == 0.004 and rec.parameters["box_m"] == [float(b) for b in BOX]
+    # the file and the summary name the kernel that made the heatmap (machines differ: window or gather)
+    assert rec.parameters["kernel"] == selected_kernel() and f"{selected_kernel()} kernel" in captured.out
     assert len(rec.points) > 0
     # the point's column: the surface point nearest the truth is within one voxel of it
     assert np.min(np.linalg.norm(rec.points - POINT, axis=1)) < 0.004 * np.sqrt(3)

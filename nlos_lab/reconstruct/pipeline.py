@@ -14,6 +14,7 @@ from nlos_lab.reconstruct.backprojection import backproject_scan
 from nlos_lab.reconstruct.coarse import check_box_reach, fine_grid, object_voxels, search_grid
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
+from nlos_lab.reconstruct.kernel import selected_kernel
 from nlos_lab.reconstruct.measurements import check_image
 from nlos_lab.reconstruct.memory import check_fits, pass_estimate
 from nlos_lab.reconstruct.params import ReconParams
@@ -205,6 +206,7 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     parameters["coarse"] = coarse_info or None
     parameters["positions_used"] = len(positions)
     parameters["pixels_used"] = int(np.count_nonzero(scan.usable_pixels()))
+    parameters["kernel"] = "paired" if getattr(scan, "is_paired", False) else selected_kernel()
     return Reconstruction(grid=grid, heatmap=vol.heatmap, filtered=vol.filtered, confidence=vol.confidence,
                           surface=surface, parameters=parameters, timings=timings, source_scan=source_scan,
                           coarse=coarse_vol)
