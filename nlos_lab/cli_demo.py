@@ -41,12 +41,14 @@ def run(args) -> int:
     from nlos_lab.progress import ProgressBar
     from nlos_lab.protocols import load_protocol
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
+    from nlos_lab.reconstruct.kernel import selected_kernel
     from nlos_lab.reconstruct.ply import write_ply
     from nlos_lab.scanfile import read_scan
     from nlos_lab.sequencer import ScanRunner
     from sim_devices.bench import open_sim_bench
 
     params = preset(args.preset)
+    selected_kernel()          # a bad NLOS_KERNEL is refused before the scan, not after it
     protocol = load_protocol(args.protocol)
     out = args.out
     try:

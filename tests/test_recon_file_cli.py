@@ -148,3 +148,12 @@ def test_cli_unreadable_scan(tmp_path, capsys, kind):
     code = run(parse_args([str(path), "--out", str(tmp_path / "x.h5")]))
     err = capsys.readouterr().err.strip().splitlines()
     assert code != 0 and len(err) == 1 and "cannot read the scan" in err[0], err
+
+
+def test_cli_refuses_an_unknown_kernel_before_any_work(scan_path, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("NLOS_KERNEL", "fastest")
+    out = tmp_path / "recon.h5"
+    code = run(parse_args([str(scan_path), "--out", str(out), "--voxel-size", "0.004", "--box", *BOX]))
+    err = capsys.readouterr().err
+    assert code == 2 and "unknown backprojection kernel 'fastest'" in err and "Traceback" not in err
+    assert not out.exists()

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
 from nlos_lab.reconstruct import kernel as K
 from nlos_lab.reconstruct import window_kernel as W
@@ -191,5 +192,5 @@ def test_kernel_choice(monkeypatch):
     monkeypatch.setenv(K.KERNEL_ENV, "gather")
     assert K.selected_kernel() == "gather"
     monkeypatch.setenv(K.KERNEL_ENV, "fastest")
-    with pytest.raises(ValueError, match=r"unknown backprojection kernel 'fastest' .*allowed: window, gather"):
+    with pytest.raises(InvalidParameterError, match=r"kernel 'fastest' .*allowed: window, gather"):
         K.selected_kernel()

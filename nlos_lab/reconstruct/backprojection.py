@@ -20,7 +20,7 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import kernel_layout, layout_images, run_kernel
+from nlos_lab.reconstruct.kernel import kernel_layout, layout_images, run_kernel, selected_kernel
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_factor,
@@ -46,6 +46,7 @@ class Backprojector:
                  time_factor: int = 1, alpha: float = 1.0):
         if not np.isfinite(alpha) or alpha < 0:
             raise InvalidParameterError(f"alpha must be a finite number >= 0, got {alpha}")
+        selected_kernel()      # refuses a bad NLOS_KERNEL now, not at the first position
         self.setup = setup
         self.grid = grid
         self.alpha = float(alpha)

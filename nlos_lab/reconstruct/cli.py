@@ -86,12 +86,14 @@ def _fail(message: str, code: int) -> int:
 
 
 def run(args) -> int:
+    from nlos_lab.reconstruct.kernel import selected_kernel
     from nlos_lab.reconstruct.pipeline import reconstruct
     from nlos_lab.reconstruct.ply import write_ply
     from nlos_lab.reconstruct.recfile import write_reconstruction
 
     try:
         params, box = _params(args)
+        selected_kernel()          # a bad NLOS_KERNEL is refused before any work
     except InvalidParameterError as err:
         return _fail(str(err), EXIT_BAD_INPUT)
     try:

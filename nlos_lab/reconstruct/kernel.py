@@ -55,6 +55,7 @@ from llvmlite import ir
 from numba.core import types
 from numba.core.extending import intrinsic
 
+from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S
 
 PAD_FRONT = 1
@@ -285,11 +286,11 @@ def selected_kernel(requested: str | None = None) -> str:
     if name is None:
         return "window" if avx512_available() else "gather"
     if name not in KERNELS:
-        raise ValueError(f"unknown backprojection kernel {name!r} (from {'the call' if requested else KERNEL_ENV}); "
-                         f"allowed: {', '.join(KERNELS)}")
+        raise InvalidParameterError(f"unknown backprojection kernel {name!r} (from "
+                                    f"{'the call' if requested else KERNEL_ENV}); allowed: {', '.join(KERNELS)}")
     if name == "window" and not avx512_available():
-        raise ValueError("the window kernel needs a CPU with AVX-512F, which numba does not see here; "
-                         f"use the gather kernel ({KERNEL_ENV}=gather)")
+        raise InvalidParameterError("the window kernel needs a CPU with AVX-512F, which numba does not see here; "
+                                    f"use the gather kernel ({KERNEL_ENV}=gather)")
     return name
 
 
