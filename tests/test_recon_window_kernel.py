@@ -3,7 +3,7 @@
 The general agreement (random images, jitter, α, oriented grids, paths outside the window, incremental =
 batch) runs for both kernels in test_recon_kernel.py and test_recon_stability.py; here: the layouts, the
 choice between the window lookup and a gather for paths spread wider than the window, the steps over four
-lasers at once, tiles cut at the grid's edge, a subset of tiles, and the choice of kernel.
+lasers at once, tiles cut at the grid's edge, a subset of tiles (the choice of kernel: test_recon_kernel_choice.py).
 """
 
 import numpy as np
@@ -11,7 +11,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
 from nlos_lab.reconstruct import kernel as K
 from nlos_lab.reconstruct import window_kernel as W
@@ -183,14 +182,3 @@ def test_window_kernel_equals_the_gather_kernel_on_random_geometry(voxel_mm, bin
     gather, _ = run(setup, grid, images, jitter, alpha, kernel="gather")
     scale = max(float(np.abs(gather).max()), 1e-30)
     np.testing.assert_allclose(win / scale, gather / scale, rtol=0, atol=RTOL)
-
-
-def test_kernel_choice(monkeypatch):
-    monkeypatch.delenv(K.KERNEL_ENV, raising=False)
-    assert K.selected_kernel() == "window"
-    assert K.selected_kernel("gather") == "gather"
-    monkeypatch.setenv(K.KERNEL_ENV, "gather")
-    assert K.selected_kernel() == "gather"
-    monkeypatch.setenv(K.KERNEL_ENV, "fastest")
-    with pytest.raises(InvalidParameterError, match=r"kernel 'fastest' .*allowed: window, gather"):
-        K.selected_kernel()
