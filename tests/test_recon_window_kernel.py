@@ -3,7 +3,8 @@
 The general agreement (random images, jitter, α, oriented grids, paths outside the window, incremental =
 batch) runs for both kernels in test_recon_kernel.py and test_recon_stability.py; here: the layouts, the
 choice between the window lookup and a gather for paths spread wider than the window, the steps over four
-lasers at once, tiles cut at the grid's edge, a subset of tiles (the choice of kernel: test_recon_kernel_choice.py).
+lasers at once, tiles cut at the grid's edge, a subset of tiles, and random geometry against the gather
+kernel (the choice of kernel: test_recon_kernel_choice.py).
 """
 
 import numpy as np
