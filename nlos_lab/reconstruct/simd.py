@@ -26,6 +26,7 @@ kernel carries :data:`SOURCE_KEY` (a hash of this file) in its closure, which nu
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from pathlib import Path
 
@@ -55,6 +56,12 @@ def avx512_available() -> bool:
         return "+avx512f" in str(config.CPU_FEATURES).split(",")
     if config.CPU_NAME is not None and config.CPU_NAME in ("generic", ""):
         return False
+    return _host_has_avx512f()
+
+
+@functools.cache
+def _host_has_avx512f() -> bool:
+    # asking LLVM takes ~0.35 ms and the answer cannot change: once per process, not once per kernel call
     try:
         return bool(ll.get_host_cpu_features().get("avx512f", False))
     except RuntimeError:          # LLVM cannot tell on this platform
