@@ -279,7 +279,6 @@ def _make_backproject(load_only: bool):
             kb_flat = k_b.ravel()
             sb_flat = span_b.ravel()
             ka_flat = k_a.ravel()
-            multi_done = np.zeros(ng, dtype=np.bool_)
             n_chunks = (n_pix + chunk_pixels - 1) // chunk_pixels
             chunk_span = np.zeros((ng, n_chunks), dtype=np.float32)      # widest b' spread of a chunk's pixels
             for g in range(ng):
@@ -288,61 +287,51 @@ def _make_backproject(load_only: bool):
             for ch in range(n_chunks):
                 c0 = ch * chunk_pixels
                 c1 = min(n_pix, c0 + chunk_pixels)
-                for i in range(n_las):
+                for i0 in range(0, n_las, MULTI):
+                    i1 = min(n_las, i0 + MULTI)
                     for g in range(ng):
                         if not used[g]:
                             continue
-                        if i % MULTI == 0 and i + MULTI <= n_las:
+                        off = (g * n_las + i0) * LANES
+                        if i1 - i0 == MULTI and span_a[g, i0:i1].max() + chunk_span[g, ch] <= SPAN_LIMIT:
                             # MULTI lasers per step where all of them fit the window (offsets loaded once)
-                            span = span_a[g, i]
-                            for n in range(1, MULTI):
-                                span = max(span, span_a[g, i + n])
-                            if span + chunk_span[g, ch] <= SPAN_LIMIT:
-                                multi_done[g] = True
-                                off = (g * n_las + i) * LANES
-                                if load_only:
-                                    multi_load_only(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                            if load_only:
+                                multi_load_only(img, img_len, i0, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                                a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i0,
+                                                n_bins, c0, c1, s_flat, off)
+                            elif unit:
+                                multi_sum_unit(img, img_len, i0, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                               a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i0, n_bins,
+                                               c0, c1, s_flat, off)
+                            else:
+                                multi_sum_weighted(img, img_len, i0, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                                   a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i0,
+                                                   n_bins, c0, c1, s_flat, off)
+                            continue
+                        for i in range(i0, i1):
+                            off = (g * n_las + i) * LANES
+                            fits = span_a[g, i] + chunk_span[g, ch] <= SPAN_LIMIT
+                            if load_only:
+                                window_load_only(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                                 a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i, n_bins,
+                                                 c0, c1, s_flat, off)
+                            elif fits and unit:
+                                window_sum_unit(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                                a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i, n_bins,
+                                                c0, c1, s_flat, off)
+                            elif fits:
+                                window_sum_weighted(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
                                                     a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i,
                                                     n_bins, c0, c1, s_flat, off)
-                                elif unit:
-                                    multi_sum_unit(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
-                                                   a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i,
-                                                   n_bins, c0, c1, s_flat, off)
-                                else:
-                                    multi_sum_weighted(img, img_len, i, b_flat, w_flat, start_flat, kb_flat,
-                                                       g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, ka_flat,
-                                                       g * n_las + i, n_bins, c0, c1, s_flat, off)
+                            elif unit:
+                                mixed_sum_unit(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                               a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i, n_bins,
+                                               c0, c1, s_flat, off, sb_flat, span_a[g, i], x_max, gathered)
                             else:
-                                multi_done[g] = False
-                        if multi_done[g] and i - i % MULTI + MULTI <= n_las:
-                            continue
-                        ka = k_a[g, i]
-                        sa = span_a[g, i]
-                        off = (g * n_las + i) * LANES
-                        # windows starting below −(WINDOW − 1) or above T + 1 hold only padding zeros
-                        lo_kb = -(WINDOW - 1) - ka
-                        hi_kb = n_bins + 1 - ka
-                        fits = sa + chunk_span[g, ch] <= SPAN_LIMIT
-                        if load_only:
-                            window_load_only(img, i * img_len, b_flat, w_flat, start_flat, kb_flat, sb_flat,
-                                             g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, sa, ka, lo_kb, hi_kb,
-                                             x_max, c0, c1, s_flat, off, gathered)
-                        elif unit and fits:
-                            window_sum_unit(img, i * img_len, b_flat, w_flat, start_flat, kb_flat, sb_flat,
-                                            g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, sa, ka, lo_kb, hi_kb,
-                                            x_max, c0, c1, s_flat, off, gathered)
-                        elif unit:
-                            mixed_sum_unit(img, i * img_len, b_flat, w_flat, start_flat, kb_flat, sb_flat,
-                                           g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, sa, ka, lo_kb, hi_kb,
-                                           x_max, c0, c1, s_flat, off, gathered)
-                        elif fits:
-                            window_sum_weighted(img, i * img_len, b_flat, w_flat, start_flat, kb_flat, sb_flat,
-                                                g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, sa, ka, lo_kb,
-                                                hi_kb, x_max, c0, c1, s_flat, off, gathered)
-                        else:
-                            mixed_sum_weighted(img, i * img_len, b_flat, w_flat, start_flat, kb_flat, sb_flat,
-                                               g * n_pix, a_flat, off, r_flat, g * LANES, c_dt, sa, ka, lo_kb,
-                                               hi_kb, x_max, c0, c1, s_flat, off, gathered)
+                                mixed_sum_weighted(img, img_len, i, b_flat, w_flat, start_flat, kb_flat, g * n_pix,
+                                                   a_flat, off, r_flat, g * LANES, c_dt, ka_flat, g * n_las + i,
+                                                   n_bins, c0, c1, s_flat, off, sb_flat, span_a[g, i], x_max,
+                                                   gathered)
             n_gathered += gathered[0]
             add_in_order(heat, flats, lane_q, w_l, sums)
         return n_gathered
