@@ -21,15 +21,13 @@ with the same helpers, carrying only the ``contract`` flag (fused multiply-adds,
 variant computes the same bits for the same step.
 
 Only for CPUs with AVX-512F (:func:`avx512_available`); the gather kernel serves the others. Numba's on-disk
-cache of the kernel that inlines these intrinsics would not notice an edit of this module by itself, so the
-kernel carries :data:`SOURCE_KEY` (a hash of this file) in its closure, which numba's cache key includes.
+cache of the kernel that inlines these intrinsics would not notice an edit of this module by itself; the
+package's cache directory, keyed by all its sources (:mod:`nlos_lab.jit_cache`), does.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
-from pathlib import Path
 
 import llvmlite.binding as ll
 from llvmlite import ir
@@ -37,7 +35,6 @@ from numba import config
 from numba.core import cgutils, types
 from numba.core.extending import intrinsic
 
-SOURCE_KEY = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()   # changes with this file
 LANES = 16
 WINDOW = 32
 SPAN_LIMIT = float(WINDOW - 4)   # max a' + max b'_j for the window: bin index ≤ 30, index + 1 ≤ 31

@@ -43,7 +43,6 @@ from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, time_majo
 from nlos_lab.reconstruct.simd import (
     LANES,
     MULTI,
-    SOURCE_KEY,
     SPAN_LIMIT,
     WINDOW,
     mixed_sum_unit,
@@ -216,9 +215,7 @@ def add_in_order(heat, flats, lane_q, w_l, sums):
 def _make_backproject(load_only: bool):
     """The window kernel, or with ``load_only`` the benchmark's ceiling: the same loops and loads with the
     lookups and arithmetic replaced by bitwise ORs of the loaded values (a compile-time constant, so each
-    is compiled without the other's branch). ``source_key`` (a hash of :mod:`simd`, whose intrinsics the
-    kernel inlines) is part of numba's cache key, so an edit of simd.py recompiles the cached kernel."""
-    source_key = SOURCE_KEY
+    is compiled without the other's branch)."""
 
     @numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)
     def backproject_windows(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
@@ -229,8 +226,6 @@ def _make_backproject(load_only: bool):
         :func:`window_images`, ``row`` = :func:`window_row`; ``chunk_pixels``: pixels per chunk.
         Returns the number of (group, laser, pixel) steps whose paths spread wider than the window (gathered).
         """
-        if len(source_key) == 0:     # never: references the key so that it is a closure variable
-            return -1
         n_las = laser_spots.shape[0]
         n_pix = pixels.shape[0]
         x_max = np.float32(n_bins + PAD_FRONT)
