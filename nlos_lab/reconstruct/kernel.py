@@ -144,6 +144,16 @@ def load_at(typingctx, arr, idx):
     return sig, codegen
 
 
+@numba.njit(nogil=True, inline="always", cache=True)
+def voxel_centre(origin, axes, voxel_size, a, b, c):
+    """The centre of voxel (a, b, c): ``origin`` (voxel (0, 0, 0)'s centre) + a·du·u + b·dv·v + c·dw·w, with
+    the unit axes u, v, w the rows of ``axes`` (inlined, so the caller's fastmath flags apply)."""
+    x = origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0] + c * voxel_size[2] * axes[2, 0]
+    y = origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1] + c * voxel_size[2] * axes[2, 1]
+    z = origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2] + c * voxel_size[2] * axes[2, 2]
+    return x, y, z
+
+
 @numba.njit(nogil=True, fastmath=FASTMATH, cache=True)
 def tile_terms(tile, shape, origin, axes, voxel_size, laser_spots, r1, a_offset_bins, pixels, r4, inv_c_dt, alpha,
                tile_u, tile_v):
@@ -173,12 +183,7 @@ def tile_terms(tile, shape, origin, axes, voxel_size, laser_spots, r1, a_offset_
     for a in range(a0, a_end):
         for b in range(b0, b_end):
             flats[q] = (a * nv + b) * nw + c
-            sx = origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0] \
-                + c * voxel_size[2] * axes[2, 0]
-            sy = origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1] \
-                + c * voxel_size[2] * axes[2, 1]
-            sz = origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2] \
-                + c * voxel_size[2] * axes[2, 2]
+            sx, sy, sz = voxel_centre(origin, axes, voxel_size, a, b, c)
             # simple loops (no branch, no reduction mixed with stores) so that LLVM vectorises the square roots
             for j in range(n_pix):
                 dx = sx - pixels[j, 0]

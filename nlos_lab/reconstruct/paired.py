@@ -41,7 +41,7 @@ from numba.core.extending import intrinsic
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, pad_images, padded_row_stride
+from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, pad_images, padded_row_stride, voxel_centre
 from nlos_lab.reconstruct.measurements import check_batch, check_factor, check_image, check_jitter, downsample_time
 
 BLOCK = 256
@@ -173,12 +173,8 @@ def backproject_paired_tiles(heat, origin, axes, voxel_size, shape, lasers, sens
             for b in range(b0, b_end):
                 flat = (a * nv + b) * nw + c
                 flats[q] = flat
-                px[q] = np.float32(origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0]
-                                   + c * voxel_size[2] * axes[2, 0])
-                py[q] = np.float32(origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1]
-                                   + c * voxel_size[2] * axes[2, 1])
-                pz[q] = np.float32(origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2]
-                                   + c * voxel_size[2] * axes[2, 2])
+                x, y, z = voxel_centre(origin, axes, voxel_size, a, b, c)
+                px[q], py[q], pz[q] = np.float32(x), np.float32(y), np.float32(z)
                 acc[q] = heat[flat]
                 q += 1
         # a block of measurements at a time; per voxel the sum over the block's measurements is the

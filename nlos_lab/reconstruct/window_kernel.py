@@ -39,7 +39,7 @@ import math
 import numba
 import numpy as np
 
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, time_major_stride
+from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, time_major_stride, voxel_centre
 from nlos_lab.reconstruct.simd import (
     LANES,
     MULTI,
@@ -133,12 +133,7 @@ def fill_group(g, tile, ga, gb, nu_t, nv_t, shape, origin, axes, voxel_size, las
         b = tile[1] + min(vb, nv_t - 1)
         lane_q[g, lane] = lane if real[lane] else -1
         flats[g, lane] = (a * nv + b) * nw + c
-        sx[lane] = origin[0] + a * voxel_size[0] * axes[0, 0] + b * voxel_size[1] * axes[1, 0] \
-            + c * voxel_size[2] * axes[2, 0]
-        sy[lane] = origin[1] + a * voxel_size[0] * axes[0, 1] + b * voxel_size[1] * axes[1, 1] \
-            + c * voxel_size[2] * axes[2, 1]
-        sz[lane] = origin[2] + a * voxel_size[0] * axes[0, 2] + b * voxel_size[1] * axes[1, 2] \
-            + c * voxel_size[2] * axes[2, 2]
+        sx[lane], sy[lane], sz[lane] = voxel_centre(origin, axes, voxel_size, a, b, c)
     r_min = np.full(LANES, np.inf)
     for j in range(n_pix):
         for lane in range(LANES):
