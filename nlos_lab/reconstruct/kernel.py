@@ -106,15 +106,15 @@ def time_major_images(images: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(parallel=True, nogil=True, cache=True)
-def _pixel_major_to_time_major(padded, n_pix, row_stride, out, out_stride):
-    # padded (N, P·row_stride) pixel-major → out (N, rows·out_stride) time-major; rows = row_stride here
-    n = padded.shape[0]
-    rows = out.shape[1] // out_stride
-    for m in numba.prange(n * rows):
-        i = m // rows
-        r = m % rows
+def copy_padded_rows(src, n_pix, n_bins, src_t, src_j, src_off, out, out_t, out_j, out_off):
+    """Copy rows r = 0 … T + 2 of every pixel's padded time axis (PAD_FRONT zero, T bins, PAD_BACK zeros)
+    between image layouts: sample (r, j) of position i sits at ``off + r·t + j·j_step`` in each (the
+    time-major layout has t = row stride, j_step = 1; the pixel-major ones t = 1, j_step = row length)."""
+    rows = n_bins + PAD_FRONT + PAD_BACK
+    for i in numba.prange(src.shape[0]):
         for j in range(n_pix):
-            out[i, r * out_stride + j] = padded[i, j * row_stride + r]
+            for r in range(rows):
+                out[i, out_off + r * out_t + j * out_j] = src[i, src_off + r * src_t + j * src_j]
 
 
 def time_major_from_padded(padded: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
@@ -122,8 +122,8 @@ def time_major_from_padded(padded: np.ndarray, n_pixels: int, n_bins: int) -> np
     stride = time_major_stride(n_pixels)
     rows = time_major_rows(n_bins)
     out = np.zeros((padded.shape[0], rows * stride), dtype=np.float32)
-    _pixel_major_to_time_major(np.ascontiguousarray(padded, dtype=np.float32), int(n_pixels),
-                               int(padded_row_stride(n_bins)), out, int(stride))
+    copy_padded_rows(np.ascontiguousarray(padded, dtype=np.float32), int(n_pixels), int(n_bins), 1,
+                     int(padded_row_stride(n_bins)), 0, out, int(stride), 1, 0)
     return out
 
 

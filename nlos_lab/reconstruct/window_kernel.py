@@ -39,7 +39,14 @@ import math
 import numba
 import numpy as np
 
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, time_major_stride, voxel_centre
+from nlos_lab.reconstruct.kernel import (
+    FASTMATH,
+    PAD_BACK,
+    PAD_FRONT,
+    copy_padded_rows,
+    time_major_stride,
+    voxel_centre,
+)
 from nlos_lab.reconstruct.simd import (
     LANES,
     MULTI,
@@ -74,22 +81,12 @@ def window_images(images: np.ndarray) -> np.ndarray:
     return out.reshape(n, p * row)
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
-def _copy_rows(src, n_pix, n_bins, src_t, src_j, src_off, out, out_t, out_j, out_off):
-    # bins r = 0 … T + 2 of the padded rows (PAD_FRONT zero, T bins, PAD_BACK zeros) of every pixel
-    rows = n_bins + PAD_FRONT + PAD_BACK
-    for i in numba.prange(src.shape[0]):
-        for j in range(n_pix):
-            for r in range(rows):
-                out[i, out_off + r * out_t + j * out_j] = src[i, src_off + r * src_t + j * src_j]
-
-
 def windows_from_time_major(time_major: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
     """The :func:`window_images` layout from :func:`kernel.time_major_images`' (same values and zeros)."""
     row = window_row(n_bins)
     out = np.zeros((time_major.shape[0], n_pixels * row), dtype=np.float32)
-    _copy_rows(np.ascontiguousarray(time_major, dtype=np.float32), int(n_pixels), int(n_bins),
-               int(time_major_stride(n_pixels)), 1, 0, out, 1, int(row), EXTRA)
+    copy_padded_rows(np.ascontiguousarray(time_major, dtype=np.float32), int(n_pixels), int(n_bins),
+                     int(time_major_stride(n_pixels)), 1, 0, out, 1, int(row), EXTRA)
     return out
 
 
@@ -97,8 +94,8 @@ def time_major_from_windows(windows: np.ndarray, n_pixels: int, n_bins: int) -> 
     """The :func:`kernel.time_major_images` layout from :func:`window_images`' (for the gather kernel)."""
     stride = time_major_stride(n_pixels)
     out = np.zeros((windows.shape[0], (n_bins + PAD_FRONT + PAD_BACK) * stride), dtype=np.float32)
-    _copy_rows(np.ascontiguousarray(windows, dtype=np.float32), int(n_pixels), int(n_bins), 1, int(window_row(n_bins)),
-               EXTRA, out, int(stride), 1, 0)
+    copy_padded_rows(np.ascontiguousarray(windows, dtype=np.float32), int(n_pixels), int(n_bins), 1,
+                     int(window_row(n_bins)), EXTRA, out, int(stride), 1, 0)
     return out
 
 
