@@ -12,13 +12,13 @@ calibration spot lands. ``nlos-lab sim-devices --write-bench FILE`` writes the s
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from nlos_lab import reader_limits as L
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import DEFAULT_FWHM_S, Setup, TimeWindow
 from nlos_lab.scan import CalibrationSpot
@@ -58,42 +58,88 @@ def write_bench_description(path, geometry: Setup, time_origin_s: float, spot: C
     return path
 
 
-def _vec(data, key, shape):
+def _nested_numbers(value, key: str, origin: str):
+    """A TOML number or (nested) list of numbers as floats; booleans, strings and tables are refused."""
+    if isinstance(value, bool) or isinstance(value, str | dict) or value is None:
+        shown = repr(value)[:40]
+        raise InvalidParameterError(f"bench description {origin}: {key} holds {shown}; expected numbers")
+    if isinstance(value, list):
+        return [_nested_numbers(v, key, origin) for v in value]
+    if not isinstance(value, int | float):
+        raise InvalidParameterError(f"bench description {origin}: {key} holds {value!r}; expected numbers")
+    return float(value)
+
+
+def _vec(data, key, shape, origin: str = ""):
+    if key not in data:
+        raise InvalidParameterError(f"bench description {origin}: missing {key}")
+    raw = _nested_numbers(data[key], key, origin)
     try:
-        arr = np.asarray(data[key], dtype=np.float64)
-    except KeyError:
-        raise InvalidParameterError(f"bench description: missing {key}") from None
-    except (TypeError, ValueError) as err:
-        raise InvalidParameterError(f"bench description: {key} must be numbers: {err}") from err
-    if (shape[0] is not None and arr.shape != shape) or arr.ndim != len(shape) or not np.all(np.isfinite(arr)):
-        raise InvalidParameterError(f"bench description: {key} must be finite with shape {shape}, got {arr.shape}")
+        arr = np.asarray(raw, dtype=np.float64)
+    except ValueError:            # ragged lists
+        raise InvalidParameterError(f"bench description {origin}: {key} must be a regular array of shape "
+                                    f"{shape}") from None
+    if (shape[0] is not None and arr.shape != shape) or arr.ndim != len(shape) or \
+            (len(shape) == 2 and arr.shape[1] != shape[1]):
+        raise InvalidParameterError(f"bench description {origin}: {key} must have shape "
+                                    f"{tuple('n' if d is None else d for d in shape)}, got {arr.shape}")
+    L.check_points(InvalidParameterError, key, arr, origin=f"bench description {origin}")
     return arr
 
 
+def _number(table, key: str, origin: str, *, lo=None, hi=None, integer: bool = False, default=None, why: str = ""):
+    """One TOML number (an integer with ``integer``) within [lo, hi]; bool, text and NaN refused."""
+    if key not in table:
+        if default is None:
+            raise InvalidParameterError(f"bench description {origin}: missing {key}")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidParameterError(f"bench description {origin}: {key} = {value!r} must be "
+                                    f"{'an integer' if integer else 'a number'}")
+    if integer and not isinstance(value, int):
+        raise InvalidParameterError(f"bench description {origin}: {key} = {value!r} must be an integer")
+    L.check_range(InvalidParameterError, key, float(value), lo, hi, origin=f"bench description {origin}", why=why)
+    return int(value) if integer else float(value)
+
+
 def load_bench_description(path) -> BenchDescription:
-    path = Path(path)
+    """Read and validate a bench description (TOML): every value typed, finite and in range
+    (docs/formats.md, "What the reader accepts"); one InvalidParameterError line otherwise."""
     try:
-        data = tomllib.loads(path.read_text())
+        path = Path(path)
+        text = path.read_text()
+        data = tomllib.loads(text)
     except FileNotFoundError:
         raise InvalidParameterError(f"bench description {str(path)!r} does not exist") from None
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise InvalidParameterError(f"bench description {path}: {err}") from err
+    except (OSError, ValueError, UnicodeDecodeError) as err:     # TOMLDecodeError is a ValueError, as is a NUL
+        raise InvalidParameterError(f"bench description {str(path)!r}: {' '.join(str(err).split())[:160]}") \
+            from err
     unknown = sorted(set(data) - _KEYS)
     if unknown:
         raise InvalidParameterError(f"bench description {path}: unknown key {unknown[0]!r}; allowed: "
                                     f"{', '.join(sorted(_KEYS))}")
-    pixels = _vec(data, "wall_pixels_m", (None, 3))
-    t0 = data.get("time_origin_s")
-    if not isinstance(t0, int | float) or not math.isfinite(t0):
-        raise InvalidParameterError(f"bench description {path}: time_origin_s must be a number of seconds")
+    pixels = _vec(data, "wall_pixels_m", (None, 3), path)
+    L.check_count(InvalidParameterError, "wall_pixels_m: number of pixels", len(pixels), L.MAX_PIXELS,
+                  origin=f"bench description {path}")
+    t0 = _number(data, "time_origin_s", path, lo=-L.TIME_START_LIMIT_S, hi=L.TIME_START_LIMIT_S,
+                 why="seconds since the pulse left the laser")
+    fwhm = _number(data, "fwhm_s", path, lo=L.FWHM_S[0], hi=L.FWHM_S[1], default=DEFAULT_FWHM_S)
     spot = data.get("calibration_spot")
     if not isinstance(spot, dict) or set(spot) != _SPOT_KEYS:
         raise InvalidParameterError(f"bench description {path}: [calibration_spot] needs exactly "
                                     f"{', '.join(sorted(_SPOT_KEYS))}")
-    geometry = Setup(_vec(data, "laser_origin_m", (3,)), _vec(data, "camera_origin_m", (3,)), pixels,
-                     pixels[:1], _vec(data, "wall_normal", (3,)), TimeWindow(float(t0), 1e-12, 1),
-                     fwhm_s=float(data.get("fwhm_s", DEFAULT_FWHM_S)))
-    cal = CalibrationSpot(int(spot["pixel"]), int(spot["half_width_px"]), float(spot["time_s"]),
-                          float(spot["counts"]), tuple(float(x) for x in _vec(spot, "wall_point_m", (3,))))
-    dark = data.get("dark_counts_per_bin")
-    return BenchDescription(geometry, float(t0), cal, None if dark is None else float(dark))
+    n_pix = len(pixels)
+    where = f"{path} [calibration_spot]"
+    pixel = _number(spot, "pixel", where, lo=0, hi=n_pix - 1, integer=True,
+                    why=f"a pixel of the {n_pix} in wall_pixels_m, so the spot can be masked")
+    half = _number(spot, "half_width_px", where, lo=0, hi=n_pix - 1, integer=True)
+    time_s = _number(spot, "time_s", where, lo=-L.TIME_START_LIMIT_S, hi=L.TIME_START_LIMIT_S)
+    counts = _number(spot, "counts", where, lo=0, hi=None)
+    point = _vec(spot, "wall_point_m", (3,), where)
+    dark = _number(data, "dark_counts_per_bin", path, lo=0, hi=65535, default=-1.0)
+    geometry = Setup(_vec(data, "laser_origin_m", (3,), path), _vec(data, "camera_origin_m", (3,), path), pixels,
+                     pixels[:1], _vec(data, "wall_normal", (3,), path), TimeWindow(float(t0), 1e-12, 1),
+                     fwhm_s=fwhm)
+    cal = CalibrationSpot(pixel, half, time_s, counts, tuple(float(x) for x in point))
+    return BenchDescription(geometry, float(t0), cal, None if dark < 0 else float(dark))

@@ -9,9 +9,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from nlos_lab.errors import NlosLabError
+from nlos_lab.errors import InvalidParameterError, NlosLabError
 
 EXIT_BAD_INPUT = 2
+IMG_SET = "HPD-TA .img set"
 
 
 def register(sub) -> None:
@@ -27,9 +28,12 @@ def register(sub) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("input", metavar="IN", type=Path, help="an nlos-lab scan file or a y-tal capture (HDF5)")
+    p.add_argument("input", metavar="IN", type=Path,
+                   help="an nlos-lab scan file, a y-tal capture (HDF5), or a .toml manifest of HPD-TA .img streak "
+                        "images (bench description + one laser spot in metres per image; see docs/devices_remoteex.md)")
     p.add_argument("output", metavar="OUT", type=Path,
-                   help="the file to write, in the other format (refuses to overwrite without --overwrite)")
+                   help="the file to write, in the other format (refuses to overwrite without --overwrite); a scan "
+                        "file to OUT.toml writes HPD-TA .img files (OUT_NNN.img, OUT_bench.toml) and that manifest")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
 
 
@@ -38,30 +42,78 @@ def _fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _check_path(path: Path, what: str) -> None:
+    text = str(path)
+    bad = next((c for c in text if ord(c) < 32 or ord(c) == 127), None)
+    if bad is not None:
+        raise InvalidParameterError(f"{what} {text!r} holds the control character {bad!r}; file names may not")
+
+
 def run(args) -> int:
     from nlos_lab.scanfile import read_scan, write_scan
     from nlos_lab.ytal import capture_format, read_ytal, write_ytal
 
     src, dst = Path(args.input), Path(args.output)
+    tmp = None
     try:
+        _check_path(src, "IN")
+        _check_path(dst, "OUT")
         if dst.exists() and src.exists() and dst.resolve() == src.resolve():
             raise NlosLabError(f"IN and OUT are the same file ({src}); pick another OUT")
         if dst.exists() and not args.overwrite:
             raise NlosLabError(f"{dst} already exists; refusing to overwrite it (remove it or add --overwrite)")
-        fmt = capture_format(src)
-        if fmt == "y-tal":
+        if dst.is_dir():
+            raise NlosLabError(f"OUT {dst} is a folder; give a file name")
+        fmt = IMG_SET if src.suffix.lower() == ".toml" else capture_format(src)
+        # written beside OUT, read back with the same reader, and only then put in place: a converted file that
+        # our own reader would refuse is never left behind (and an existing OUT is untouched until then)
+        tmp = dst.with_name(f".{dst.name}.converting")
+        tmp.unlink(missing_ok=True)
+        if fmt == IMG_SET:          # a TOML manifest of HPD-TA .img streak images (nlos_lab.hpdta_img)
+            from nlos_lab.hpdta_img import import_img_set
+
+            scan = import_img_set(src)
+            write_scan(tmp, scan)
+            what, reread = "nlos-lab scan file", read_scan
+        elif fmt == "y-tal":
             scan = read_ytal(src)
-            write_scan(dst, scan, overwrite=args.overwrite)
-            what = "nlos-lab scan file"
+            write_scan(tmp, scan)
+            what, reread = "nlos-lab scan file", read_scan
+        elif dst.suffix.lower() == ".toml":      # a scan file out as HPD-TA .img files plus their manifest
+            from nlos_lab.hpdta_img import export_img_set, import_img_set
+
+            scan = read_scan(src)
+            if not scan.acquired.all():
+                raise NlosLabError(f"{src} has {int(scan.acquired.sum())} of {scan.acquired.size} positions "
+                                   "acquired; an .img set holds complete scans (finish it with scan --resume)")
+            export_img_set(scan, tmp, stem=dst.stem, overwrite=args.overwrite)
+            what, reread = IMG_SET, import_img_set
         else:
             scan = read_scan(src)
-            write_ytal(dst, scan, overwrite=args.overwrite)
-            what = "y-tal capture"
-    except (NlosLabError, OSError) as err:
+            write_ytal(tmp, scan)
+            what, reread = "y-tal capture", read_ytal
+        try:
+            back = reread(tmp)
+        except NlosLabError as err:
+            raise NlosLabError(f"the converted {what} would not be readable, so nothing was written to {dst}: "
+                               f"{err}") from err
+        if back.images.shape != scan.images.shape or int(back.acquired.sum()) != int(scan.acquired.sum()):
+            raise NlosLabError(f"the converted {what} reads back as {back.images.shape} with "
+                               f"{int(back.acquired.sum())} acquired positions instead of {scan.images.shape} with "
+                               f"{int(scan.acquired.sum())}; nothing was written to {dst}")
+        tmp.replace(dst)
+        tmp = None
+    except (NlosLabError, OSError, ValueError) as err:
         return _fail(str(err))
+    finally:
+        if tmp is not None:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
     s = scan.setup
     shape = (f"{s.n_positions} paired measurements" if scan.is_paired
              else f"{s.n_positions} laser positions x {s.n_pixels} pixels")
     print(f"converted {src} ({fmt}) to {dst} ({what}): {shape}, {s.n_bins} bins of {s.time_bin_s * 1e12:.3f} ps "
-          f"from {s.time_start_s * 1e9:.4f} ns")
+          f"from {s.time_start_s * 1e9:.4f} ns; read back and checked")
     return 0

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -37,9 +37,23 @@ def _num(sec: str, key: str, value, lo=None, hi=None, integer=False, lo_open=Fal
     return int(value) if integer else float(value)
 
 
-def _str(sec, key, value, choices=None):
+MAX_EXPLICIT_SPOTS = 10_000
+"""Most spots an explicit ``spots_m`` list may hold (the same cap as ``positions`` of the lines pattern)."""
+
+MAX_TEXT = 10_000
+"""Longest name, description, scene or path (characters)."""
+
+
+def _str(sec, key, value, choices=None, *, multiline: bool = False):
     if not isinstance(value, str):
         raise ProtocolFileError(f"[{sec}] {key} = {value!r}: expected a string")
+    allowed = "\n\t" if multiline else ""
+    bad = next((c for c in value if (ord(c) < 32 or 127 <= ord(c) < 160) and c not in allowed), None)
+    if bad is not None:
+        raise ProtocolFileError(f"[{sec}] {key} = {value[:60]!r} holds the control character {bad!r}; "
+                                f"{'text' if multiline else 'names'} may not")
+    if len(value) > MAX_TEXT:
+        raise ProtocolFileError(f"[{sec}] {key} is {len(value)} characters long; at most {MAX_TEXT}")
     if choices is not None and value not in choices:
         raise ProtocolFileError(f"[{sec}] {key} = {value!r}: allowed values are {', '.join(map(repr, choices))}")
     return value
@@ -105,7 +119,7 @@ def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
         raise ProtocolFileError(f"{origin}: not valid TOML: {err}") from err
     _check_keys("top level", data, _TOP)
     name = _str("top level", "name", data.get("name", Path(origin).stem))
-    description = _str("top level", "description", data.get("description", ""))
+    description = _str("top level", "description", data.get("description", ""), multiline=True)
     if "scan" not in data:
         raise ProtocolFileError(f"{origin}: missing [scan] table (what to scan)")
     scan = data["scan"]
@@ -128,6 +142,8 @@ def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
         raw = scan.get("spots_m")
         if not isinstance(raw, list) or not raw:
             raise ProtocolFileError("[scan] spots_m must be a non-empty list of [x, y] wall points in metres")
+        if len(raw) > MAX_EXPLICIT_SPOTS:
+            raise ProtocolFileError(f"[scan] spots_m lists {len(raw):,} spots; at most {MAX_EXPLICIT_SPOTS:,}")
         rows = []
         for k, row in enumerate(raw):
             if not isinstance(row, list) or len(row) != 2:
@@ -165,15 +181,40 @@ def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
     )
     out = data.get("output", {})
     _check_keys("output", out, _OUTPUT)
-    output = _str("output", "path", out.get("path", f"{name}.h5"))
+    output = check_output_path(_str("output", "path", out.get("path", f"{name}.h5")))
     sim = data.get("simulation", {})
     _check_keys("simulation", sim, _SIM)
     scene = _str("simulation", "scene", sim["scene"]) if "scene" in sim else None
+    if not name.strip():
+        raise ProtocolFileError("[top level] name is empty")
     return Protocol(name, description, spots, camera, policy, output, scene, text)
+
+
+def check_output_path(text: str) -> str:
+    """A protocol's ``[output] path``: a relative file name inside the working folder (docs/protocols.md).
+
+    A protocol is data that may come from anyone, so it may not write outside the folder the scan runs in:
+    absolute paths, ``..`` and a home-folder ``~`` are refused (``nlos-lab scan --out`` writes anywhere).
+    """
+    name = "[output] path"
+    if not text.strip():
+        raise ProtocolFileError(f"{name} is empty; give a file name such as 'scan.h5'")
+    pure = PurePosixPath(text.replace("\\", "/"))
+    if pure.is_absolute() or (len(text) > 1 and text[1] == ":"):
+        raise ProtocolFileError(f"{name} = {text!r} is absolute; a protocol writes inside the working folder "
+                                "(give a relative name, or pass --out on the command line to write elsewhere)")
+    if ".." in pure.parts or text.startswith("~"):
+        raise ProtocolFileError(f"{name} = {text!r} leaves the working folder; give a name inside it (or pass "
+                                "--out on the command line to write elsewhere)")
+    if pure.name in ("", "."):
+        raise ProtocolFileError(f"{name} = {text!r} names a folder, not a file")
+    return text
 
 
 def load_protocol(path) -> Protocol:
     """Load a protocol file (a path, or the name of a shipped protocol such as ``paper-60``)."""
+    if any(ord(c) < 32 for c in str(path)):
+        raise ProtocolFileError(f"protocol file name {str(path)!r} holds a control character")
     p = Path(path)
     if not p.exists() and (PROTOCOLS_DIR / f"{path}.toml").exists():
         p = PROTOCOLS_DIR / f"{path}.toml"

@@ -20,10 +20,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from nlos_lab import h5items as H
+from nlos_lab import reader_limits as L
 from nlos_lab.errors import (
     FormatError,
     MalformedItemError,
     MissingItemError,
+    NlosLabError,
     NotHDF5Error,
     ScanFileError,
 )
@@ -94,6 +97,8 @@ class ScanWriter:
                layout: str = "product") -> ScanWriter:
         path = Path(path)
         _check_layout(layout, setup)      # issue 8
+        # a scan recorded into a file its own reader would refuse would be lost: refused before the file exists
+        L.check_setup(ScanFileError, setup, origin=f"cannot write scan file {path}")
         if path.exists() and not overwrite:
             raise ScanFileError(f"{path} already exists; refusing to overwrite a scan (remove it or pick --out)")
         lock = _writer_lock(path)
@@ -333,16 +338,14 @@ def write_scan(path, scan: Scan, *, overwrite: bool = False) -> Path:
 # --- reading -----------------------------------------------------------------------------------------------
 
 def _need(h5: h5py.File, path: str):
-    if path not in h5:
-        raise MissingItemError(f"scan file is missing {path}")
-    item = h5[path]
-    if not isinstance(item, h5py.Dataset):
-        raise MalformedItemError(f"{path} must be a dataset, found a group")
-    if path in _UNITS and "units" not in item.attrs:
-        raise MalformedItemError(f"{path} has no 'units' attribute (expected units={_UNITS[path]!r})")
-    if path in _UNITS and _str_attr(item.attrs["units"]) != _UNITS[path]:
-        raise MalformedItemError(
-            f"{path} has units={_str_attr(item.attrs['units'])!r}, expected {_UNITS[path]!r}")
+    """The dataset at ``path``, checked to be a local dataset with the contract's units."""
+    item = H.dataset(h5, path)
+    if path in _UNITS:
+        if "units" not in item.attrs:
+            raise MalformedItemError(f"{path} has no 'units' attribute (expected units={_UNITS[path]!r})")
+        units = H.attr_text(item.attrs, "units")
+        if units != _UNITS[path]:
+            raise MalformedItemError(f"{path} has units={units[:40]!r}, expected {_UNITS[path]!r}")
     return item
 
 
@@ -356,8 +359,12 @@ def _finite(path: str, arr: np.ndarray, shape: tuple | None = None) -> np.ndarra
 
 def check_hdf5_file(path, what: str = "scan file") -> Path:
     """``path`` as a Path if it is an existing HDF5 file; ScanFileError / NotHDF5Error otherwise."""
-    path = Path(path)
-    if not path.is_file():
+    try:
+        path = Path(path)
+        exists = path.is_file()
+    except (TypeError, ValueError, OSError) as err:         # e.g. an embedded NUL byte in the name
+        raise ScanFileError(f"{what} name {str(path)!r} is not a usable path: {err}") from err
+    if not exists:
         raise ScanFileError(f"{what} {str(path)!r} does not exist")
     try:
         is_h5 = h5py.is_hdf5(path)
@@ -380,109 +387,224 @@ def open_scan_file(path, swmr: bool = False) -> h5py.File:
             h5 = h5py.File(path, "r", swmr=True)
         except OSError as err2:
             raise ScanFileError(f"cannot open {path} as HDF5: {err2}") from err2
-    fmt = _str_attr(h5.attrs.get("format", ""))
-    if fmt != FORMAT:
+    try:
+        fmt = H.attr_text(h5.attrs, "format")
+        if fmt != FORMAT:
+            raise FormatError(f"{path} has format={fmt[:40]!r}, expected {FORMAT!r}")
+        try:
+            version = H.attr_number(h5.attrs, "format_version", "format_version", integer=True)
+        except (MissingItemError, MalformedItemError) as err:
+            raise FormatError(f"{path} has no integer format_version attribute ({err})") from None
+        if version > FORMAT_VERSION:
+            raise FormatError(f"{path} is {FORMAT} version {version}, newer than this reader "
+                              f"(reads up to version {FORMAT_VERSION}); upgrade nlos-lab")
+        if version < 1:
+            raise FormatError(f"{path} has format_version={version}, expected 1")
+    except BaseException:
         h5.close()
-        raise FormatError(f"{path} has format={fmt!r}, expected {FORMAT!r}")
-    version = h5.attrs.get("format_version")
-    if version is None or int(version) != version:
-        h5.close()
-        raise FormatError(f"{path} has no integer format_version attribute")
-    if int(version) > FORMAT_VERSION:
-        h5.close()
-        raise FormatError(f"{path} is {FORMAT} version {int(version)}, newer than this reader "
-                          f"(reads up to version {FORMAT_VERSION}); upgrade nlos-lab")
-    if int(version) < 1:
-        h5.close()
-        raise FormatError(f"{path} has format_version={int(version)}, expected 1")
+        raise
     return h5
 
 
+def _geometry_shape(h5, name: str, expected) -> tuple:
+    ds = _need(h5, f"/geometry/{name}")
+    if ds.shape is None:
+        raise MalformedItemError(f"/geometry/{name} is empty (no value stored)")
+    H._check_shape(f"/geometry/{name}", ds.shape, expected, None)
+    return ds.shape
+
+
+def _images_stored(ds, acquired: np.ndarray) -> None:
+    """Every acquired position's image is stored in the file (not only declared and read back as zeros)."""
+    n_acq = int(np.count_nonzero(acquired))
+    if n_acq == 0:
+        return
+    if ds.chunks is None:
+        if not H.stored(ds):
+            raise MalformedItemError(f"/streak/images declares shape {ds.shape} but holds no data, though "
+                                     f"{n_acq} positions are marked acquired")
+        return
+    n_chunks = H.stored_chunks(ds)
+    if n_chunks is None or ds.chunks[0] != 1:
+        return
+    per_position = -(-ds.shape[1] // ds.chunks[1]) * -(-ds.shape[2] // ds.chunks[2])
+    if n_chunks < n_acq * per_position:
+        raise MalformedItemError(
+            f"/streak/images holds data for at most {n_chunks // per_position} positions but /streak/acquired marks "
+            f"{n_acq} as acquired: the file declares images it does not hold")
+
+
+def _read_spot(cal_attrs, n_pixels: int) -> CalibrationSpot | None:
+    if "spot_pixel" not in cal_attrs:
+        return None
+    num = H.attr_number
+    pixel = num(cal_attrs, "spot_pixel", "/calibration attribute spot_pixel", integer=True)
+    if not 0 <= pixel < n_pixels:
+        raise MalformedItemError(f"/calibration attribute spot_pixel = {pixel} is not a pixel of this scan "
+                                 f"(0 to {n_pixels - 1}): the calibration spot could not be masked")
+    half = num(cal_attrs, "spot_half_width_px", "/calibration attribute spot_half_width_px", integer=True)
+    if not 0 <= half < n_pixels:
+        raise MalformedItemError(f"/calibration attribute spot_half_width_px = {half}; allowed 0 to {n_pixels - 1}")
+    time_s = L.check_range(MalformedItemError, "/calibration attribute spot_time_s",
+                           num(cal_attrs, "spot_time_s", "/calibration attribute spot_time_s"),
+                           -L.TIME_START_LIMIT_S, L.TIME_START_LIMIT_S)
+    counts = L.check_range(MalformedItemError, "/calibration attribute spot_counts",
+                           num(cal_attrs, "spot_counts", "/calibration attribute spot_counts"), 0, None)
+    point = H.attr_array(cal_attrs, "spot_wall_point", "/calibration attribute spot_wall_point", shape=(3,))
+    if point is None:
+        raise MissingItemError("/calibration attribute spot_wall_point is missing (spot_pixel is set)")
+    L.check_points(MalformedItemError, "/calibration attribute spot_wall_point", point)
+    return CalibrationSpot(pixel, half, time_s, counts, tuple(float(x) for x in point))
+
+
+def _read_ground_truth(h5, n: int) -> GroundTruth | None:
+    if "/ground_truth" not in h5:
+        return None
+    grp = h5["/ground_truth"]
+    if not isinstance(grp, h5py.Group):
+        raise MalformedItemError("/ground_truth must be a group, found a dataset")
+    cap = L.MAX_PIXELS * 16
+    pts = L.check_points(MalformedItemError, "/ground_truth/points", H.read_numbers(
+        _need(h5, "/ground_truth/points"), "/ground_truth/points", shape=(None, 3), max_elements=cap))
+    nrm = H.read_numbers(_need(h5, "/ground_truth/normals"), "/ground_truth/normals", shape=pts.shape,
+                         max_elements=cap)
+    extra = {}
+    for name in ("jitter", "power"):
+        ds = H.dataset(h5, f"/ground_truth/{name}", required=False)
+        extra[name] = None if ds is None else H.read_numbers(ds, f"/ground_truth/{name}", shape=(n,))
+    return GroundTruth(H.attr_text(grp.attrs, "scene"), pts, nrm, jitter_s=extra["jitter"], power=extra["power"])
+
+
+def _read_events(h5) -> np.ndarray:
+    ds = _need(h5, "/calibration/events")
+    if ds.shape is None or ds.ndim != 1:
+        raise MalformedItemError(f"/calibration/events has shape {ds.shape}, expected (E,)")
+    if ds.dtype.names is None or set(ds.dtype.names) != set(EVENT_DTYPE.names):
+        raise MalformedItemError(f"/calibration/events has fields {ds.dtype.names}, expected {EVENT_DTYPE.names}")
+    L.check_count(MalformedItemError, "/calibration/events: number of events", ds.shape[0], L.MAX_EVENTS, lo=0)
+    if not H.stored(ds):
+        raise MalformedItemError(f"/calibration/events declares {ds.shape[0]} events but holds no data")
+    if ds.shape[0] == 0:
+        return np.zeros(0, EVENT_DTYPE)
+    try:
+        events = ds[()]
+        out = np.zeros(len(events), EVENT_DTYPE)
+        for name in EVENT_DTYPE.names:
+            out[name] = events[name]
+    except (OSError, TypeError, ValueError) as err:
+        raise MalformedItemError(f"/calibration/events cannot be read as events: {str(err)[:120]}") from err
+    return out
+
+
 def read_scan(path, *, swmr: bool = False) -> Scan:
-    """Read and validate a scan file; raises a specific ScanFileError subclass naming the item."""
+    """Read and validate a scan file; raises a specific ScanFileError subclass naming the item.
+
+    Every item is checked against the ranges a real instrument produces (:mod:`nlos_lab.reader_limits`,
+    docs/formats.md "What the reader accepts") from its metadata before it is read, so a declared size with
+    no data behind it is refused without being allocated.
+    """
     with open_scan_file(path, swmr=swmr) as h5:
-        # issue 8: /streak attr layout = "paired" stores the sensor spots as /geometry/sensor_spots (N, 3)
-        layout = _str_attr(h5["/streak"].attrs.get("layout", "product")) if "/streak" in h5 else "product"
-        if layout not in LAYOUTS:
-            raise MalformedItemError(f"/streak has layout={layout!r}; allowed: {', '.join(LAYOUTS)}")
-        pix_name = "sensor_spots" if layout == "paired" else "wall_pixels"
-        for item in _REQUIRED:
-            _need(h5, item.replace("wall_pixels", pix_name))
-        g = {name: _finite(f"/geometry/{name}", _need(h5, f"/geometry/{name}")[()])
-             for name in ("laser_origin", "camera_origin", pix_name, "laser_spots", "wall_normal")}
-        g["wall_pixels"] = g.pop(pix_name)
-        for name in ("laser_origin", "camera_origin", "wall_normal"):
-            _finite(f"/geometry/{name}", g[name], (3,))
-        for name in ("wall_pixels", "laser_spots"):
-            if g[name].ndim != 2 or g[name].shape[1] != 3:
-                shown = pix_name if name == "wall_pixels" else name
-                raise MalformedItemError(f"/geometry/{shown} has shape {g[name].shape}, expected (n, 3)")
-        n, p = len(g["laser_spots"]), len(g["wall_pixels"])
-        if layout == "paired":
-            if p != n:
-                raise MalformedItemError(f"/geometry/sensor_spots has {p} rows but /geometry/laser_spots has {n}: "
-                                         "a paired scan has one sensor spot per laser spot")
-            p = 1      # one transient per measurement
-        images_ds = h5["/streak/images"]
-        if images_ds.ndim != 3:
-            raise MalformedItemError(f"/streak/images has shape {images_ds.shape}, expected (N, P, T)")
-        if images_ds.dtype not in (np.uint16, np.float32):
-            raise MalformedItemError(f"/streak/images has dtype {images_ds.dtype}, expected uint16 or float32")
-        if images_ds.shape[:2] != (n, p):
-            raise MalformedItemError(
-                f"/streak/images has shape {images_ds.shape} but the geometry has {n} laser spots and "
-                f"{p} wall pixels: expected ({n}, {p}, T)")
-        t = images_ds.shape[2]
-        time_start = float(_finite("/streak/time_start", np.asarray(h5["/streak/time_start"][()])))
-        time_bin = float(_finite("/streak/time_bin", np.asarray(h5["/streak/time_bin"][()])))
-        if not time_bin > 0:
-            raise MalformedItemError(f"/streak/time_bin must be positive, got {time_bin}")
-        acquired = np.asarray(h5["/streak/acquired"][()], dtype=bool)
-        jitter = _finite("/calibration/jitter", h5["/calibration/jitter"][()], (n,))
-        power = _finite("/calibration/power", h5["/calibration/power"][()], (n,))
-        if acquired.shape != (n,):
-            raise MalformedItemError(f"/streak/acquired has shape {acquired.shape}, expected ({n},)")
-        if np.any(power[acquired] <= 0):
-            raise MalformedItemError("/calibration/power must be > 0 for every acquired position")
-        fwhm = float(h5["/streak"].attrs.get("fwhm_s", DEFAULT_FWHM_S))
         try:
-            setup = Setup(g["laser_origin"], g["camera_origin"], g["wall_pixels"], g["laser_spots"],
-                          g["wall_normal"], TimeWindow(time_start, time_bin, t), fwhm_s=fwhm)
-        except Exception as err:
-            raise MalformedItemError(f"{path}: geometry is not usable: {err}") from err
-        optional = {}
-        for name, shape in (("/calibration/background", (p, t)), ("/calibration/flat_field", (p, t)),
-                            ("/streak/time_axis", (t,))):
-            if name in h5:
-                optional[name] = _finite(name, _need(h5, name)[()], shape)
-        if "/calibration/flat_field" in optional and np.any(optional["/calibration/flat_field"] <= 0):
-            raise MalformedItemError("/calibration/flat_field must be > 0 everywhere")
-        cal_attrs = h5["/calibration"].attrs
-        spot = None
-        if "spot_pixel" in cal_attrs:
-            spot = CalibrationSpot(int(cal_attrs["spot_pixel"]), int(cal_attrs["spot_half_width_px"]),
-                                   float(cal_attrs["spot_time_s"]), float(cal_attrs["spot_counts"]),
-                                   tuple(float(x) for x in cal_attrs["spot_wall_point"]))
-        gt = None
-        if "/ground_truth" in h5:
-            grp = h5["/ground_truth"]
-            pts = _finite("/ground_truth/points", _need(h5, "/ground_truth/points")[()])
-            nrm = _finite("/ground_truth/normals", _need(h5, "/ground_truth/normals")[()], pts.shape)
-            gt = GroundTruth(_str_attr(grp.attrs.get("scene", "")), pts, nrm,
-                             jitter_s=grp["jitter"][()] if "jitter" in grp else None,
-                             power=grp["power"][()] if "power" in grp else None)
-        events = h5["/calibration/events"][()]
+            return _read_scan(h5, path)
+        except OSError as err:          # a damaged chunk or object the HDF5 library cannot read
+            raise ScanFileError(f"cannot read {path}: {' '.join(str(err).split())[:160]}") from err
+
+
+def _read_scan(h5, path) -> Scan:
+    # issue 8: /streak attr layout = "paired" stores the sensor spots as /geometry/sensor_spots (N, 3)
+    streak = h5["/streak"] if "/streak" in h5 else None
+    layout = H.attr_text(streak.attrs, "layout", "product") if streak is not None else "product"
+    if layout not in LAYOUTS:
+        raise MalformedItemError(f"/streak has layout={layout[:40]!r}; allowed: {', '.join(LAYOUTS)}")
+    pix_name = "sensor_spots" if layout == "paired" else "wall_pixels"
+    for item in _REQUIRED:
+        _need(h5, item.replace("wall_pixels", pix_name))
+    # sizes from the metadata first: nothing is read (or allocated) before they are known to be sane
+    n = _geometry_shape(h5, "laser_spots", (None, 3))[0]
+    p = _geometry_shape(h5, pix_name, (None, 3))[0]
+    L.check_count(MalformedItemError, "/geometry/laser_spots: number of laser positions", n, L.MAX_POSITIONS)
+    L.check_count(MalformedItemError, f"/geometry/{pix_name}: number of rows", p,
+                  L.MAX_POSITIONS if layout == "paired" else L.MAX_PIXELS)
+    if layout == "paired" and p != n:
+        raise MalformedItemError(f"/geometry/sensor_spots has {p} rows but /geometry/laser_spots has {n}: "
+                                 "a paired scan has one sensor spot per laser spot")
+    p_img = 1 if layout == "paired" else p      # paired: one transient per measurement
+    g = {}
+    for name, shape in (("laser_origin", (3,)), ("camera_origin", (3,)), (pix_name, (None, 3)),
+                        ("laser_spots", (None, 3)), ("wall_normal", (3,))):
+        item = f"/geometry/{name}"
+        g[name] = H.read_numbers(_need(h5, item), item, shape=shape)
+        if name != "wall_normal":
+            L.check_points(MalformedItemError, item, g[name])
+    g["wall_pixels"] = g.pop(pix_name)
+    images_ds = _need(h5, "/streak/images")
+    if images_ds.shape is None or images_ds.ndim != 3:
+        raise MalformedItemError(f"/streak/images has shape {images_ds.shape}, expected (N, P, T)")
+    if images_ds.dtype not in (np.uint16, np.float32):
+        raise MalformedItemError(f"/streak/images has dtype {images_ds.dtype}, expected uint16 or float32")
+    if images_ds.shape[:2] != (n, p_img):
+        raise MalformedItemError(
+            f"/streak/images has shape {images_ds.shape} but the geometry has {n} laser spots and "
+            f"{p_img} {'transient per measurement' if layout == 'paired' else 'wall pixels'}: "
+            f"expected ({n}, {p_img}, T)")
+    t = images_ds.shape[2]
+    L.check_sizes(MalformedItemError, n, p_img, t, what="/streak/images")
+    time_start = L.check_range(MalformedItemError, "/streak/time_start",
+                               H.read_scalar(_need(h5, "/streak/time_start"), "/streak/time_start"),
+                               -L.TIME_START_LIMIT_S, L.TIME_START_LIMIT_S)
+    time_bin = L.check_range(MalformedItemError, "/streak/time_bin",
+                             H.read_scalar(_need(h5, "/streak/time_bin"), "/streak/time_bin"), *L.TIME_BIN_S)
+    acquired = H.read_flags(_need(h5, "/streak/acquired"), "/streak/acquired", shape=(n,))
+    jitter = H.read_numbers(_need(h5, "/calibration/jitter"), "/calibration/jitter", shape=(n,))
+    if n and float(np.max(np.abs(jitter))) > L.JITTER_LIMIT_S:
+        i = int(np.argmax(np.abs(jitter)))
+        L.check_range(MalformedItemError, f"/calibration/jitter[{i}]", jitter[i], -L.JITTER_LIMIT_S,
+                      L.JITTER_LIMIT_S)
+    power = H.read_numbers(_need(h5, "/calibration/power"), "/calibration/power", shape=(n,))
+    if np.any(power[acquired] <= 0):
+        raise MalformedItemError("/calibration/power must be > 0 for every acquired position")
+    if n and float(np.max(np.abs(power))) > L.MAX_POWER:
+        raise MalformedItemError(f"/calibration/power holds {float(np.max(np.abs(power)))!r}; relative laser power "
+                                 f"is at most {L.MAX_POWER:g}")
+    fwhm = L.check_range(MalformedItemError, "/streak attribute fwhm_s",
+                         H.attr_number(streak.attrs, "fwhm_s", "/streak attribute fwhm_s", default=DEFAULT_FWHM_S),
+                         *L.FWHM_S)
+    try:
+        setup = Setup(g["laser_origin"], g["camera_origin"], g["wall_pixels"], g["laser_spots"],
+                      g["wall_normal"], TimeWindow(time_start, time_bin, t), fwhm_s=fwhm)
+    except NlosLabError as err:
+        raise MalformedItemError(f"{path}: geometry is not usable: {err}") from err
+    optional = {}
+    for name, shape in (("/calibration/background", (p_img, t)), ("/calibration/flat_field", (p_img, t)),
+                        ("/streak/time_axis", (t,))):
+        if name in h5:
+            optional[name] = H.read_numbers(_need(h5, name), name, shape=shape)
+    if "/calibration/flat_field" in optional and np.any(optional["/calibration/flat_field"] <= 0):
+        raise MalformedItemError("/calibration/flat_field must be > 0 everywhere")
+    if "/streak/time_axis" in optional:
+        axis = optional["/streak/time_axis"]
+        if np.any(np.diff(axis) <= 0):
+            raise MalformedItemError("/streak/time_axis must be strictly increasing (centre time of each bin)")
+        if float(np.max(np.abs(axis))) > 2 * L.TIME_START_LIMIT_S:
+            raise MalformedItemError(f"/streak/time_axis holds {float(np.max(np.abs(axis)))!r} s; allowed within "
+                                     f"±{2 * L.TIME_START_LIMIT_S:g} s")
+    spot = _read_spot(h5["/calibration"].attrs, setup.n_pixels)
+    gt = _read_ground_truth(h5, n)
+    events = _read_events(h5)
+    _images_stored(images_ds, acquired)
+    L.check_memory_for(ScanFileError, "/streak/images", n * p_img * t * images_ds.dtype.itemsize, origin=str(path))
+    try:
         images = images_ds[()]
-        scan = Scan(setup=setup, images=images, acquired=acquired, jitter_s=jitter, power=power,
-                    background=optional.get("/calibration/background"),
-                    flat_field=optional.get("/calibration/flat_field"),
-                    time_axis_s=optional.get("/streak/time_axis"),
-                    events=np.asarray(events).astype(EVENT_DTYPE) if len(events) else np.zeros(0, EVENT_DTYPE),
-                    calibration_spot=spot, ground_truth=gt,
-                    protocol=_str_attr(h5.attrs.get("protocol", "")),
-                    created=_str_attr(h5.attrs.get("created", "")),
-                    software_version=_str_attr(h5.attrs.get("software_version", "")), layout=layout)
-    return scan
+    except (OSError, ValueError) as err:
+        raise MalformedItemError(f"/streak/images cannot be read: {' '.join(str(err).split())[:120]}") from err
+    root = h5.attrs
+    return Scan(setup=setup, images=images, acquired=acquired, jitter_s=jitter, power=power,
+                background=optional.get("/calibration/background"),
+                flat_field=optional.get("/calibration/flat_field"),
+                time_axis_s=optional.get("/streak/time_axis"), events=events,
+                calibration_spot=spot, ground_truth=gt, protocol=H.attr_text(root, "protocol"),
+                created=H.attr_text(root, "created"), software_version=H.attr_text(root, "software_version"),
+                layout=layout)
 
 
 def scan_summary(scan: Scan) -> dict:

@@ -25,6 +25,7 @@ from numba import cuda
 
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.reconstruct.kernel import PAD_FRONT, pad_images, padded_row_stride
+from nlos_lab.reconstruct.measurements import check_bin_offsets
 
 MAX_LASERS = 64          # lasers per launch (local arrays need a size known when compiling)
 THREADS = 128
@@ -90,6 +91,7 @@ def run_cuda_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r
     Lasers are sent in launches of at most :data:`MAX_LASERS`, in order, so the float64 accumulation per
     voxel follows the positions' order as on the CPU.
     """
+    check_bin_offsets(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s)
     images = np.asarray(images, dtype=np.float32)
     n, _, t = images.shape
     jitter = np.asarray(jitter_s, dtype=np.float64)

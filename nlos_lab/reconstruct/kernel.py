@@ -333,6 +333,7 @@ def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, im
     kernel summed without its window (0 for the gather kernel).
     """
     from nlos_lab.reconstruct import window_kernel as W
+    from nlos_lab.reconstruct.measurements import check_bin_offsets
 
     if layout not in LAYOUTS:
         raise ValueError(f"unknown image layout {layout!r}; allowed: {', '.join(LAYOUTS)}")
@@ -340,6 +341,8 @@ def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, im
     stride = time_major_stride(n_pix)
     if time_rows_too_large(n_bins, stride) or n_pix * W.window_row(n_bins) > INDEX_LIMIT:
         raise ValueError(f"images of {n_pix} pixels × {n_bins} bins exceed the kernel's 32-bit indices")
+    # no kernel may see an offset that float32 cannot hold exactly (or Inf/NaN): refused here, in Python
+    check_bin_offsets(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s)
     geometry = kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s, time_bin_s)
     tiles = all_tiles(grid.shape, tile_u, tile_v) if tiles is None else np.ascontiguousarray(tiles, np.int64)
     inv_c_dt = 1.0 / (C_M_PER_S * time_bin_s)

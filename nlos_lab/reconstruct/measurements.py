@@ -13,6 +13,7 @@ Counts are summed, not averaged, so the heatmap's scale does not depend on the f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,3 +114,55 @@ def check_batch(positions, images, jitter_s, what: str = "laser position") -> tu
     if len(images) != len(positions) or len(jitter_s) != len(positions):
         raise InvalidParameterError("positions, images and jitter_s must have the same length")
     return positions, jitter_s
+
+
+BIN_OFFSET_LIMIT = 2.0**23
+"""Largest |bin offset| a kernel may compute: the kernels hold offsets in float32, floor them to integer
+window starts and rebase them (``a − ⌊min a⌋``); below 2²³ every integer part is exact in float32 with a
+bit to spare for the sum of two offsets, and the indices stay far inside int32."""
+
+
+def _grid_corners(grid) -> np.ndarray:
+    """The 8 corner voxel centres (m): every voxel centre lies in their convex hull."""
+    last = np.asarray(grid.shape, dtype=np.float64) - 1
+    steps = np.asarray(grid.voxel_size, dtype=np.float64)[:, None] * np.asarray(grid.axes, dtype=np.float64)
+    corners = [grid.origin + np.array([a, b, c]) @ steps
+               for a in (0, last[0]) for b in (0, last[1]) for c in (0, last[2])]
+    return np.asarray(corners)
+
+
+def check_bin_offsets(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s: float, time_bin_s: float) -> float:
+    """Refuse (ReconstructionError) geometry and timing whose bin offsets a kernel could not represent.
+
+    Every kernel computes, per voxel s, laser i and pixel j, the fractional bin
+    x = (D/c + jitter_i − time_start)/time_bin − 0.5 with D = r1_i + |L_i − s| + |s − w_j| + r4_j, split in
+    float32 terms. A distance to a point is convex, so over the grid's voxel centres it is largest at a
+    corner: |x| ≤ (D_max/c + max|jitter| + |time_start|)/time_bin + 2 with D_max from the 8 corners. Returns
+    that bound (bins); above :data:`BIN_OFFSET_LIMIT` (or non-finite) the offsets would lose their integer
+    parts or overflow to Inf — which the kernels' window and index arithmetic cannot survive — so it is
+    refused here, before any kernel runs.
+    """
+    from nlos_lab.geometry import C_M_PER_S
+
+    values = [np.asarray(v, dtype=np.float64).reshape(-1) for v in (laser_spots, r1, jitter_s, pixels, r4)]
+    dt = float(time_bin_s)
+    if not all(np.all(np.isfinite(v)) for v in values) or not (math.isfinite(dt) and dt > 0) \
+            or not math.isfinite(float(time_start_s)):
+        raise ReconstructionError("the geometry or time axis handed to the backprojection holds a non-finite value "
+                                  "(or a time bin that is not positive); nothing can be backprojected")
+    lasers = np.asarray(laser_spots, dtype=np.float64).reshape(-1, 3)
+    pix = np.asarray(pixels, dtype=np.float64).reshape(-1, 3)
+    if len(lasers) == 0 or len(pix) == 0:
+        return 0.0
+    corners = _grid_corners(grid)
+    r2 = float(np.max(np.linalg.norm(corners[:, None, :] - lasers[None, :, :], axis=2)))
+    r3 = float(np.max(np.linalg.norm(corners[:, None, :] - pix[None, :, :], axis=2)))
+    d_max = float(np.max(values[1])) + r2 + r3 + float(np.max(values[4]))
+    jit = float(np.max(np.abs(values[2]))) if values[2].size else 0.0
+    bound = (d_max / C_M_PER_S + jit + abs(float(time_start_s))) / dt + 2.0
+    if not bound <= BIN_OFFSET_LIMIT:
+        raise ReconstructionError(
+            f"the bin offsets of paths through this grid reach {bound:.3g} time bins of {dt:.3g} s, more than the "
+            f"{BIN_OFFSET_LIMIT:.3g} bins the kernels represent exactly; check the scan's time bin and time start "
+            "and the grid (a smaller box, or coarser time bins via --downsample)")
+    return bound
