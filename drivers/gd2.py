@@ -7,7 +7,9 @@ transport, any pyserial port name or URL opened with :func:`serial.serial_for_ur
 
 Behaviour on the wire (see docs/devices_gd2.md):
 * open: wait up to 2.5 s for the ``GD2 READY`` banner (the board resets when the port opens); with none,
-  send ``*IDN?`` once, and a valid reply means the board was already running; then ``*IDN?``.
+  send ``*IDN?``: a valid reply means the board was already running. A damaged or lost reply to it is
+  resent like any command (bounded retries); the error then says whether nothing answered, something
+  answered that is no GD-2, or the replies were garbled. With the banner: ``*IDN?`` for the identity.
 * one command in flight, under a lock; unsolicited ``FAULT <flags>`` lines are recorded (reported by
   ``status()``), never taken as replies; replies of the wrong form are skipped as stale.
 * a reply that is damaged (checksum, framing) or missing (``reply_timeout_s``), or an ``ERR 1``/``ERR 8``,
@@ -82,6 +84,7 @@ class GD2Galvo(GalvoScanner):
         """Every ``FAULT`` line received: (time.monotonic() at arrival, flags)."""
         self.discarded_lines: list[bytes] = []
         """Lines that were neither the awaited reply nor a FAULT (stale, damaged, noise), newest last."""
+        self._discard_count = 0
         self.banner_seen = False
         """Whether the last open saw the banner (False: the board answered ``*IDN?`` instead)."""
 
@@ -193,6 +196,7 @@ class GD2Galvo(GalvoScanner):
             self._record_fault(flags)
 
     def _discard(self, line: bytes) -> None:
+        self._discard_count += 1
         self.discarded_lines.append(line)
         del self.discarded_lines[:-100]
 
@@ -248,32 +252,71 @@ class GD2Galvo(GalvoScanner):
                 continue
             return "ok", value
 
-    def _transact(self, command: str, parse):
-        """Send ``command`` and return its parsed reply, resending on damaged or missing replies."""
+    def _exchange(self, command: str, parse) -> tuple[bool, object, list[tuple[str, object]]]:
+        """Send ``command``, resending on a damaged or missing reply or a retryable ERR, at most
+        ``retries + 1`` times. Returns ``(True, value, failures)`` on a valid reply, else
+        ``(False, None, failures)``; ``failures`` holds ``(kind, detail)`` of every failed attempt (kind
+        "timeout", "damaged" or "err"). A final ERR (the board refused the command) is raised at once."""
         with self._io_lock:
             payload = proto.frame(command)
-            failure: tuple = ("timeout", None)
-            attempts = self.retries + 1
-            for attempt in range(attempts):
+            failures: list[tuple[str, object]] = []
+            for attempt in range(self.retries + 1):
                 self._drain(0.0 if attempt == 0 else self.quiet_s, command)
                 self._write(payload, command)
                 kind, value = self._await_reply(command, parse)
                 if kind == "ok":
-                    return value
+                    return True, value, failures
                 if kind == "err":
                     code, word = value
                     if code not in proto.RETRYABLE_ERRORS:
                         raise proto.error_for(command, code, word)
-                failure = (kind, value)
-            kind, value = failure
-            if kind == "timeout":
-                raise DeviceTimeoutError(f"GD-2 on {self.port!r}: no reply to {command!r} after {attempts} "
-                                         f"attempts of {self.reply_timeout_s} s")
-            if kind == "damaged":
-                raise DeviceProtocolError(f"GD-2 on {self.port!r}: damaged reply to {command!r} on all "
-                                          f"{attempts} attempts; last: {value}") from value
-            code, word = value
-            raise proto.error_for(command, code, word)
+                failures.append((kind, value))
+            return False, None, failures
+
+    def _transact(self, command: str, parse):
+        """Send ``command`` and return its parsed reply, resending on damaged or missing replies."""
+        ok, value, failures = self._exchange(command, parse)
+        if ok:
+            return value
+        attempts = len(failures)
+        kind, value = failures[-1]
+        if kind == "timeout":
+            raise DeviceTimeoutError(f"GD-2 on {self.port!r}: no reply to {command!r} after {attempts} "
+                                     f"attempts of {self.reply_timeout_s} s")
+        if kind == "damaged":
+            raise DeviceProtocolError(f"GD-2 on {self.port!r}: damaged reply to {command!r} on all "
+                                      f"{attempts} attempts; last: {value}") from value
+        code, word = value
+        raise proto.error_for(command, code, word)
+
+    def _identify_running_board(self) -> tuple[str, str]:
+        """No banner: the board may already be running. ``*IDN?`` is sent, and resent within the normal
+        bounded retries when its reply is damaged or lost (a damaged reply proves something is there);
+        the error says what happened: no answer at all, answers that are no GD-2 replies, or garbled ones."""
+        discarded_before = self._discard_count
+        ok, value, failures = self._exchange("*IDN?", proto.parse_idn)
+        if ok:
+            return value
+        attempts = len(failures)
+        damaged = [detail for kind, detail in failures if kind == "damaged"]
+        busy = [detail for kind, detail in failures if kind == "err"]
+        waited = (f"no {proto.BANNER!r} banner within {self.banner_timeout_s} s, then {attempts} "
+                  f"'*IDN?' attempts of {self.reply_timeout_s} s each")
+        if damaged:
+            raise DeviceProtocolError(
+                f"a device answers on {self.port!r} but its replies to '*IDN?' were damaged on {len(damaged)} of "
+                f"{attempts} attempts ({waited}); check the cable and that the port runs at {proto.BAUDRATE} "
+                f"baud; last: {damaged[-1]}") from damaged[-1]
+        if busy:
+            code, word = busy[-1]
+            raise DeviceProtocolError(
+                f"a GD-2 answers on {self.port!r} but refused '*IDN?' with ERR {code} {word} on {len(busy)} of "
+                f"{attempts} attempts ({waited})")
+        if self._discard_count > discarded_before:
+            raise DeviceNotFoundError(
+                f"no GD-2 answered on {self.port!r}: {waited}; something answered, but not as a GD-2 "
+                f"(last line: {self.discarded_lines[-1][:40]!r})")
+        raise DeviceNotFoundError(f"no GD-2 answered on {self.port!r}: {waited}, and nothing came back")
 
     def _handshake(self) -> Identity:
         """Banner handling as the manual says, then the identity."""
@@ -288,16 +331,12 @@ class GD2Galvo(GalvoScanner):
                 continue
             self._take_unsolicited(line)
         if not self.banner_seen:
-            payload = proto.frame("*IDN?")  # sent once: a valid reply means the board was already running
-            self._drain(0.0, "*IDN?")
-            self._write(payload, "*IDN?")
-            kind, value = self._await_reply("*IDN?", proto.parse_idn)
-            if kind != "ok":
-                raise DeviceNotFoundError(
-                    f"no GD-2 answered on {self.port!r}: no {proto.BANNER!r} banner within "
-                    f"{self.banner_timeout_s} s and no valid reply to '*IDN?' ({kind})")
-            serial_no, firmware = value
-        else:
+            try:
+                serial_no, firmware = self._identify_running_board()
+            except GalvoResetError:
+                # the banner came late (a slow boot): the board has just reset, so ask as after a banner
+                self.banner_seen = True
+        if self.banner_seen:
             serial_no, firmware = self._transact("*IDN?", proto.parse_idn)
         return Identity(model="GD2", serial=serial_no, firmware=firmware)
 

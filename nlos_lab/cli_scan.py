@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shlex
+import signal
 import sys
+import threading
 from pathlib import Path
 
+from nlos_lab.cli_checks import seed_arg
 from nlos_lab.errors import NlosLabError
 
 EXIT_PAUSED = 3
@@ -18,23 +23,29 @@ def register(sub) -> None:
         description="Run a scan protocol (protocols/*.toml or a shipped name such as paper-60, preview, "
                     "letters-depth): calibration spot checked after every position, each accepted position "
                     "flushed to the HDF5 file before the next move. A killed or paused scan leaves a valid "
-                    "partial file; --resume finishes it with the protocol stored in it.")
+                    "partial file; --resume finishes it with the protocol, and on --sim the scene, seed and rig, "
+                    "recorded in it (a --protocol given with --resume must match the stored one).")
     p.add_argument("--protocol", help="protocol file or shipped protocol name")
-    p.add_argument("--resume", type=Path, metavar="SCAN", help="finish the missing positions of this scan file")
+    p.add_argument("--resume", type=Path, metavar="SCAN",
+                   help="finish the missing positions of this scan file, on the bench it was started on")
     p.add_argument("--sim", action="store_true",
                    help="run on the simulated rig (simulated GD-2 on a pseudo-terminal, simulated SC-1 on a pyusb "
-                        "backend, driven by the real drivers); the scene is the protocol's [simulation] scene")
+                        "backend, driven by the real drivers); the scene is the protocol's [simulation] scene "
+                        "(on --resume: the scene recorded in the file)")
     p.add_argument("--galvo", metavar="PORT_OR_URL", help="real bench: the GD-2's serial port or pyserial URL")
-    p.add_argument("--camera", metavar="VID:PID[:SERIAL]", help="real bench: the SC-1's USB address (1209:5c01)")
+    p.add_argument("--camera", metavar="VID:PID[:SERIAL] | remoteex://HOST[:PORT]",
+                   help="real bench: the SC-1's USB address (1209:5c01), or a Hamamatsu streak system's HPD-TA "
+                        "RemoteEx server (remoteex://camera-pc, command port 1001 by default, data port the next)")
     p.add_argument("--camera-sim", metavar="HOST:PORT", default=None,
-                   help="real bench: reach the camera of `nlos-lab sim-devices` over its bridge ($NLOS_SC1_SIM)")
+                   help="real bench: reach the camera of `nlos-lab sim-devices` over its bridge (default: "
+                        "$NLOS_SC1_SIM; unset: real USB)")
     p.add_argument("--bench", type=Path, metavar="TOML",
                    help="real bench: its description (origins, wall pixels in metres, time origin in s, calibration "
                         "spot); `nlos-lab sim-devices --write-bench FILE` writes the simulated rig's")
     p.add_argument("--out", type=Path, help="scan file to write (default: the protocol's [output] path)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="seed of the simulated rig's noise, jitter and power drift (default 0; on --resume the "
-                        "seed stored in the file)")
+    p.add_argument("--seed", type=seed_arg, default=None,
+                   help="seed of the simulated rig's noise, jitter and power drift, an integer 0 ... 2**63-1 "
+                        "(default 0; --resume uses the seed recorded in the file and refuses another)")
     p.add_argument("--realistic-timing", action="store_true",
                    help="simulated rig only: take the devices' real time (galvo settle, exposure x frames summed, "
                         "~40 ms readout) instead of answering at once")
@@ -42,28 +53,41 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.progress import ProgressBar
-    from nlos_lab.protocols import load_protocol, parse_protocol
-    from nlos_lab.scanfile import open_scan_file
-    from nlos_lab.sequencer import ScanRunner
+    from nlos_lab.protocols import load_protocol
+    from nlos_lab.sequencer import check_same_protocol, read_resume_info
 
-    if bool(args.protocol) == bool(args.resume):
+    if not args.protocol and not args.resume:
         raise NlosLabError("give either --protocol FILE (new scan) or --resume SCAN (finish a partial scan)")
+    info = read_resume_info(args.resume) if args.resume else None
+    if info is not None and info.simulated and not args.sim:
+        raise NlosLabError(f"{info.path} was started on the {info.describe()}; finish it with: "
+                           f"nlos-lab scan --resume {shlex.quote(str(info.path))} --sim")
     if not args.sim:
         missing = [f"--{n}" for n in ("galvo", "camera", "bench") if not getattr(args, n)]
         if missing:
             raise NlosLabError(f"a scan needs --sim (the simulated rig) or a real bench: {', '.join(missing)} "
                                "missing")
-    seed = args.seed
-    if args.resume:
-        out = args.resume
-        with open_scan_file(out) as h5:
-            text = h5.attrs.get("protocol", "")
-            stored_seed = h5.attrs.get("simulation_seed")
-        protocol = parse_protocol(text.decode() if isinstance(text, bytes) else str(text), origin=str(out))
-        if seed is None and stored_seed is not None:
-            seed = int(stored_seed)
-        given = None
+        if args.seed is not None:
+            raise NlosLabError("--seed seeds the simulated rig's noise; it does not apply to a real bench (add --sim)")
+    if info is not None:
+        if args.out is not None:
+            raise NlosLabError(f"--out does not go with --resume: the scan is finished in place, in {args.resume}")
+        out = info.path
+        if args.protocol:
+            check_same_protocol(load_protocol(args.protocol), info)
+        if args.sim and not info.simulated:
+            raise NlosLabError(f"{out} was recorded on a real bench; finishing it on the simulated rig (--sim) would "
+                               "mix simulated and measured positions in one file")
+        seed = info.sim_settings()["seed"] if info.simulated else 0
+        if args.seed is not None and args.seed != seed:
+            raise NlosLabError(f"--seed {args.seed} conflicts with the seed {seed} that {out} was started with; leave "
+                               "--seed out to finish it with the recorded one")
+        protocol = info.protocol
+        if info.acquired == info.positions:
+            print(f"nothing to resume: all {info.positions} positions of {out} are acquired")
+            return 0
+        print(f"resuming {out}: {info.acquired}/{info.positions} positions acquired; {info.describe()}",
+              file=sys.stderr)
     else:
         protocol = load_protocol(args.protocol)
         out = args.out or Path(protocol.output)
@@ -71,9 +95,16 @@ def run(args) -> int:
             raise NlosLabError(f"{out} already exists; refusing to overwrite a scan (use --resume {out} to finish it)")
         if not out.parent.exists():
             raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
-        given = protocol
-    seed = 0 if seed is None else seed
+        seed = 0 if args.seed is None else args.seed
+    return _scan(args, protocol, out, seed, info)
+
+
+def _scan(args, protocol, out: Path, seed: int, info) -> int:
+    from nlos_lab.progress import ProgressBar
+    from nlos_lab.sequencer import ScanRunner
+
     bar = ProgressBar("scanning", protocol.n_positions, unit="positions")
+    already = info.acquired if info is not None else 0
     done = [0]
 
     def on_event(ev):
@@ -83,27 +114,46 @@ def run(args) -> int:
         elif ev.kind in ("rejected", "retake", "fault", "reconnected", "paused", "reference", "failed"):
             print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
-    with _open(args, protocol, seed) as bench:
-        runner = ScanRunner(given, bench, out, resume=bool(args.resume), on_event=on_event,
-                            file_attrs={"simulation_seed": seed})
-        already = 0
-        if args.resume:
-            with open_scan_file(out) as h5:
-                already = int(h5["streak/acquired"][()].sum())
-        outcome = runner.run()
+    hint = _resume_hint(args, out)
+    current = []
+
+    def request_stop() -> bool:
+        for r in current:
+            r.abort()
+        return True
+
+    try:
+        with stop_on_signals(request_stop) as signals, \
+                _open(args, protocol, seed, info) as bench:
+            runner = ScanRunner(None if info is not None else protocol, bench, out, resume=info is not None,
+                                on_event=on_event)
+            current.append(runner)
+            if signals:          # a stop asked for while the bench was opening
+                runner.abort()
+            outcome = runner.run()
+    except KeyboardInterrupt:
+        signals = ["interrupt"]
+    if signals:
+        print(f"scan interrupted: {file_state(out, protocol.n_positions)}"
+              + (f"; finish it with: {hint}" if out.exists() else ""), file=sys.stderr)
+        return 130
     summary = f"{outcome.acquired}/{outcome.positions} positions in {out}"
     if outcome.state == "done":
         print(f"scan complete: {summary}")
         return 0
     if outcome.state == "paused":
-        print(f"scan paused ({outcome.reason}): {summary}; finish it with: nlos-lab scan --resume {out}"
-              + (" --sim" if args.sim else " --galvo ... --camera ... --bench ..."),
-              file=sys.stderr)
+        print(f"scan paused ({outcome.reason}): {summary}; finish it with: {hint}", file=sys.stderr)
         return EXIT_PAUSED
     if outcome.state == "aborted":
-        print(f"scan aborted: {summary}", file=sys.stderr)
+        print(f"scan aborted: {summary}; finish it with: {hint}", file=sys.stderr)
         return EXIT_ABORTED
-    message = f"scan failed ({outcome.reason}); {summary} are safe in the file"
+    if not out.exists():
+        message = f"scan failed ({outcome.reason}); nothing was written ({out} was not created)"
+    elif info is not None and runner.resume_info is not None and outcome.acquired == info.acquired:
+        message = (f"scan failed ({outcome.reason}); {out} is unchanged: {summary}, safe in the file; finish it "
+                   f"with: {hint}")
+    else:
+        message = f"scan failed ({outcome.reason}); {summary} are safe in the file; finish it with: {hint}"
     if runner.file_broken:
         # the HDF5 library cannot close a file whose last write was refused and would crash at exit: say
         # why and leave at once (everything flushed before the refused write is on disk)
@@ -113,20 +163,74 @@ def run(args) -> int:
     raise NlosLabError(message)
 
 
-def _open(args, protocol, seed):
+def _resume_hint(args, out: Path) -> str:
+    """The command that finishes ``out`` on the same bench."""
+    cmd = f"nlos-lab scan --resume {shlex.quote(str(out))}"
     if args.sim:
-        from sim_devices.bench import open_sim_bench
+        return cmd + " --sim"
+    real = (f" --galvo {shlex.quote(args.galvo)} --camera {shlex.quote(args.camera)} "
+            f"--bench {shlex.quote(str(args.bench))}")
+    if args.camera_sim:
+        real += f" --camera-sim {shlex.quote(args.camera_sim)}"
+    return cmd + real
 
+
+def file_state(out: Path, positions: int) -> str:
+    """What the scan file holds now, read back from it (after the writer closed it)."""
+    from nlos_lab.scanfile import open_scan_file
+
+    if not out.exists():
+        return f"nothing was written ({out} was not created)"
+    try:
+        with open_scan_file(out) as h5:
+            acquired = int(h5["streak/acquired"][()].sum())
+    except (NlosLabError, OSError, KeyError) as err:
+        return f"{out} could not be read back ({err})"
+    return f"{acquired}/{positions} positions are safe in {out}"
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop):
+    """Ctrl-C (SIGINT) and SIGTERM alike call ``stop()``, which asks the scan to end between positions (the
+    position being written is finished, the devices are closed, the simulated rig's servers and their
+    temporary folder are removed); a second signal, or one that ``stop()`` cannot take (it returns False),
+    interrupts at once. Yields the list of signals received (a caller that starts its scan later checks it)."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handler(signum, frame):
+        received.append(signum)
+        if len(received) > 1 or not stop():
+            raise KeyboardInterrupt
+        print("\nstopping after the current position (press Ctrl-C again to stop at once)", file=sys.stderr,
+              flush=True)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield received
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _open(args, protocol, seed, info):
+    if args.sim:
+        from sim_devices.bench import open_sim_bench, open_sim_bench_for
+
+        if info is not None:     # exactly the rig the file was started on: scene, seed, pixels, bins, noise
+            return open_sim_bench_for(info, realistic_timing=args.realistic_timing)
         return open_sim_bench(protocol.scene or "patch", seed=seed, realistic_timing=args.realistic_timing)
     from nlos_lab.benchfile import load_bench_description
     from nlos_lab.scripting import open_bench
+    from sim_devices.usb_bridge import backend_from_env
 
     desc = load_bench_description(args.bench)
-    backend = None
-    if args.camera_sim:
-        from sim_devices.usb_bridge import backend_from_env
-
-        backend = backend_from_env(args.camera_sim)
-    return open_bench(galvo=args.galvo, camera=args.camera, geometry=desc.geometry, time_origin_s=desc.time_origin_s,
-                      calibration_spot=desc.calibration_spot, dark_counts_per_bin=desc.dark_counts_per_bin,
-                      camera_backend=backend)
+    backend = backend_from_env(args.camera_sim)      # --camera-sim, else $NLOS_SC1_SIM, else real USB
+    bench = open_bench(galvo=args.galvo, camera=args.camera, geometry=desc.geometry,
+                       time_origin_s=desc.time_origin_s, calibration_spot=desc.calibration_spot,
+                       dark_counts_per_bin=desc.dark_counts_per_bin, camera_backend=backend)
+    if backend is not None:
+        bench.close_hooks.append(backend.close)      # the bridge's sockets
+    return bench

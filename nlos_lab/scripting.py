@@ -14,12 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from nlos_lab.errors import InvalidParameterError
+from nlos_lab.errors import InvalidParameterError, SequencerError
 from nlos_lab.geometry import Setup
+from nlos_lab.noise import NoiseModel
 from nlos_lab.protocols import Protocol, load_protocol
 from nlos_lab.scan import CalibrationSpot, Scan
 from nlos_lab.scanfile import read_scan
-from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner
+from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, read_resume_info
 
 
 @dataclass
@@ -48,16 +49,31 @@ def open_bench(*, sim: bool = False, scene: str = "patch", seed: int = 0, transp
                               ("time_origin_s", time_origin_s), ("calibration_spot", calibration_spot)) if v is None]
     if missing:
         raise InvalidParameterError(f"a real bench needs {', '.join(missing)} (or pass sim=True)")
+    from drivers.cameras import camera_from_address
     from drivers.gd2 import GD2Galvo
-    from drivers.sc1 import SC1Camera
 
-    return Bench(GD2Galvo(galvo), SC1Camera.from_address(camera, backend=camera_backend), geometry,
+    return Bench(GD2Galvo(galvo), camera_from_address(camera, backend=camera_backend), geometry,
                  float(time_origin_s), calibration_spot, dark_counts_per_bin)
+
+
+def open_sim_bench_to_resume(path, *, transport: str = "pty") -> Bench:
+    """The simulated rig a partial scan file was started on (its recorded scene, seed and rig), to finish it
+    with ``run_protocol(None, bench, path, resume=True)``; a file recorded on a real bench is refused."""
+    info = read_resume_info(path)
+    if not info.simulated:
+        raise SequencerError(f"{info.path} was recorded on a real bench; open that bench with open_bench(galvo=..., "
+                             "camera=..., ...) to finish it")
+    from sim_devices.bench import open_sim_bench
+
+    st = info.sim_settings()
+    return open_sim_bench(st["scene"], seed=st["seed"], transport=transport, n_pixels=st["n_pixels"],
+                          n_bins=st["n_bins"], noise=None if st["noise"] is None else NoiseModel(**st["noise"]))
 
 
 def run_protocol(protocol: Protocol | str | Path, bench: Bench, out, *, on_event=None,
                  resume: bool = False) -> ScanResult:
-    """Run (or, with ``resume``, finish) a protocol into the scan file ``out`` and read it back."""
+    """Run (or, with ``resume``, finish) a protocol into the scan file ``out`` and read it back. A resume
+    refuses a bench other than the one the file was started on (see :func:`open_sim_bench_to_resume`)."""
     proto = None if resume and protocol is None else (
         protocol if isinstance(protocol, Protocol) else load_protocol(protocol))
     runner = ScanRunner(proto, bench, out, resume=resume, on_event=on_event)

@@ -20,6 +20,7 @@ no concrete device: ``Bench`` holds device interfaces from :mod:`nlos_lab.device
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import math
 import threading
 import time
@@ -72,6 +73,11 @@ class Bench:
     dark_counts_per_bin: float | None = None
     ground_truth: GroundTruth | None = None
     close_hooks: list[Callable[[], None]] = field(default_factory=list)
+    provenance: dict = field(default_factory=dict)
+    """What made this bench's data, recorded as top-level attributes of every scan file it starts and
+    compared when it resumes one (a file is finished only on the bench it was started on): for the
+    simulated rig ``simulation_scene`` (the scene name or mesh path), ``simulation_seed`` and
+    ``simulation_rig`` (JSON: pixels, time rows, noise model); empty for a real bench."""
 
     def close(self) -> None:
         for dev in (self.galvo, self.camera):
@@ -126,6 +132,167 @@ class ScanOutcome:
     reason: str = ""
 
 
+PROVENANCE_KEYS = ("simulation_scene", "simulation_seed", "simulation_rig")
+SIMULATE_PROTOCOL_MARK = "# simulated scan"
+"""How the protocol text that ``nlos-lab simulate`` stores begins (it renders whole scans, never resumed)."""
+
+
+@dataclass(frozen=True)
+class ResumeInfo:
+    """What a partial scan file says about how it was started (see :func:`read_resume_info`)."""
+
+    path: Path
+    protocol: Protocol
+    acquired: int
+    positions: int
+    provenance: dict
+    """The recorded :attr:`Bench.provenance` keys (files written before they were recorded may lack some)."""
+    ground_truth_scene: str | None
+    """The ``/ground_truth`` scene name: only simulated scans carry one."""
+    geometry: dict
+
+    @property
+    def simulated(self) -> bool:
+        return self.ground_truth_scene is not None or "simulation_scene" in self.provenance
+
+    def sim_settings(self) -> dict:
+        """How to rebuild the simulated rig this file was started on: ``scene``, ``seed`` and the rig's
+        ``n_pixels``, ``n_bins``, ``noise`` (a dict of NoiseModel fields, or None: the default). Files that
+        predate the recorded provenance fall back to the ground truth's scene, the stored seed (else 0) and
+        the rig's defaults; the geometry check of the resume still refuses a rig that differs."""
+        rec = self.provenance
+        scene = rec.get("simulation_scene") or self.ground_truth_scene or self.protocol.scene or "patch"
+        rig = rec.get("simulation_rig", {})
+        return {"scene": scene, "seed": int(rec.get("simulation_seed", 0)),
+                "n_pixels": int(rig.get("n_pixels", self.geometry["n_pixels"])),
+                "n_bins": int(rig.get("n_bins", self.geometry["n_bins"])), "noise": rig.get("noise")}
+
+    def describe(self) -> str:
+        if not self.simulated:
+            return "recorded on a real bench"
+        st = self.sim_settings()
+        return f"simulated rig, scene {st['scene']!r}, seed {st['seed']}"
+
+
+def _text_attr(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _provenance_value(key: str, value):
+    if key == "simulation_seed":
+        return int(value)
+    if key == "simulation_rig":
+        return json.loads(_text_attr(value))
+    return _text_attr(value)
+
+
+def read_resume_info(path) -> ResumeInfo:
+    """Read what is needed to finish the partial scan file ``path``; refuses, with the reason, files that
+    cannot be resumed (written by ``nlos-lab simulate``, converted or scripted files without a scan protocol,
+    a stored protocol that does not match the file)."""
+    from nlos_lab.scanfile import open_scan_file
+
+    path = Path(path)
+    with open_scan_file(path) as h5:
+        text = _text_attr(h5.attrs.get("protocol", ""))
+        if text.startswith(SIMULATE_PROTOCOL_MARK):
+            raise SequencerError(f"{path} was written by `nlos-lab simulate`, not by a scan, and cannot be resumed "
+                                 "(simulate renders every position at once; run it again for another scan)")
+        if not text.strip():
+            raise SequencerError(f"{path} records no scan protocol (it was converted or written by a script, not by "
+                                 "`nlos-lab scan`), so it cannot be resumed")
+        try:
+            acquired = np.asarray(h5["streak/acquired"][()], dtype=bool).reshape(-1)
+            geo = h5["geometry"]
+            geometry = {"n_pixels": int(h5["streak/images"].shape[1]), "n_bins": int(h5["streak/images"].shape[2]),
+                        "time_start_s": float(h5["streak/time_start"][()]),
+                        "time_bin_s": float(h5["streak/time_bin"][()]),
+                        "laser_origin": np.asarray(geo["laser_origin"][()], dtype=np.float64),
+                        "camera_origin": np.asarray(geo["camera_origin"][()], dtype=np.float64),
+                        "wall_pixels": (np.asarray(geo["wall_pixels"][()], dtype=np.float64)
+                                        if "wall_pixels" in geo else None)}
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise SequencerError(f"{path} lacks what a resume needs (acquired flags, geometry, time axis): "
+                                 f"{err}") from err
+        provenance = {}
+        for key in PROVENANCE_KEYS:
+            if key in h5.attrs:
+                try:
+                    provenance[key] = _provenance_value(key, h5.attrs[key])
+                except (TypeError, ValueError) as err:
+                    raise SequencerError(f"{path} has a malformed {key} attribute ({err}); it cannot be resumed "
+                                         "on the rig it was started on") from err
+        gt_scene = _text_attr(h5["ground_truth"].attrs.get("scene", "")) if "ground_truth" in h5 else None
+    protocol = parse_protocol(text, origin=f"{path} (stored protocol)")
+    if protocol.n_positions != len(acquired):
+        raise SequencerError(f"{path} holds {len(acquired)} positions but its stored protocol names "
+                             f"{protocol.n_positions}; it cannot be resumed")
+    return ResumeInfo(path, protocol, int(acquired.sum()), len(acquired), provenance, gt_scene, geometry)
+
+
+def _device_identities(bench) -> dict[str, str]:
+    """``camera_model``, ``camera_serial``, ``camera_firmware`` and the same for the galvo: which instruments
+    recorded the scan, as they named themselves when opened."""
+    out = {}
+    for kind, device in (("camera", bench.camera), ("galvo", bench.galvo)):
+        ident = device.identity
+        out.update({f"{kind}_model": str(ident.model), f"{kind}_serial": str(ident.serial),
+                    f"{kind}_firmware": str(ident.firmware)})
+    return out
+
+
+def _describe_provenance(key: str, value) -> str:
+    if key == "simulation_scene":
+        return f"scene {value!r}"
+    if key == "simulation_seed":
+        return f"seed {value}"
+    return f"rig {json.dumps(value, sort_keys=True)}"
+
+
+def check_same_bench(info: ResumeInfo, bench: Bench) -> None:
+    """Refuse, with a one-line reason, to finish ``info``'s file on a bench other than the one it was
+    started on (real versus simulated; another scene, seed or rig)."""
+    bench_simulated = bench.ground_truth is not None or "simulation_scene" in bench.provenance
+    if info.simulated and not bench_simulated:
+        raise SequencerError(f"{info.path} was started on the {info.describe()}; finish it on the simulated rig "
+                             "(--sim), not on a real bench")
+    if not info.simulated and bench_simulated:
+        raise SequencerError(f"{info.path} was recorded on a real bench; finishing it on the simulated rig would mix "
+                             "simulated and measured positions in one file")
+    for key in PROVENANCE_KEYS:
+        if key in info.provenance and key in bench.provenance:
+            recorded, given = info.provenance[key], _provenance_value(key, bench.provenance[key])
+            if recorded != given:
+                raise SequencerError(f"{info.path} was started with {_describe_provenance(key, recorded)}; this bench "
+                                     f"has {_describe_provenance(key, given)}: resume on the bench the file was "
+                                     "started on")
+    if (info.ground_truth_scene is not None and bench.ground_truth is not None
+            and info.ground_truth_scene != bench.ground_truth.scene):
+        raise SequencerError(f"{info.path} holds the scene {info.ground_truth_scene!r}; this bench renders "
+                             f"{bench.ground_truth.scene!r}: resume on the scene the file was started with")
+
+
+def _check_same_setup(info: ResumeInfo, setup: Setup) -> None:
+    """The resumed bench must record exactly the geometry and time axis the file was started with."""
+    g = info.geometry
+    problems = []
+    if (setup.n_pixels, setup.n_bins) != (g["n_pixels"], g["n_bins"]):
+        problems.append(f"{setup.n_pixels} pixels x {setup.n_bins} bins instead of {g['n_pixels']} x {g['n_bins']}")
+    else:
+        for name, ours, theirs in (("time start", setup.time_start_s, g["time_start_s"]),
+                                   ("time bin", setup.time_bin_s, g["time_bin_s"])):
+            if not math.isclose(ours, theirs, rel_tol=1e-9, abs_tol=1e-18):
+                problems.append(f"{name} {ours:.6g} s instead of {theirs:.6g} s")
+        for name, ours, theirs in (("laser origin", setup.laser_origin, g["laser_origin"]),
+                                   ("camera origin", setup.camera_origin, g["camera_origin"]),
+                                   ("wall pixels", setup.wall_pixels, g["wall_pixels"])):
+            if theirs is not None and not np.allclose(ours, theirs, rtol=0, atol=1e-9):
+                problems.append(f"another {name}")
+    if problems:
+        raise SequencerError(f"this bench does not record what {info.path} was started with ("
+                             + "; ".join(problems) + "); resume on the bench the file was started on")
+
+
 def scan_setup(bench: Bench, protocol: Protocol) -> Setup:
     """The scan's Setup: bench geometry, the protocol's spots and the camera's (linear) time window."""
     t = bench.camera.n_bins
@@ -172,17 +339,14 @@ class ScanRunner:
         self.on_event = on_event
         self.stop_when_paused = stop_when_paused
         self.settle_s = float(settle_s)
+        self.resume_info: ResumeInfo | None = None
         if resume:
-            from nlos_lab.scanfile import open_scan_file
-
-            with open_scan_file(self.out_path) as h5:
-                stored = h5.attrs.get("protocol", "")
-                stored = stored.decode() if isinstance(stored, bytes) else str(stored)
-            stored_protocol = parse_protocol(stored, origin=f"{self.out_path} (stored protocol)")
-            if protocol is not None and not _same_protocol(protocol, stored_protocol):
-                raise SequencerError(f"the protocol given differs from the one stored in {self.out_path}; "
-                                     "resume with the stored one (leave out --protocol)")
-            protocol = stored_protocol
+            info = read_resume_info(self.out_path)
+            if protocol is not None:
+                check_same_protocol(protocol, info)
+            check_same_bench(info, bench)
+            self.resume_info = info
+            protocol = info.protocol
         if protocol is None:
             raise SequencerError("a protocol is needed to start a scan")
         self.protocol = protocol
@@ -194,6 +358,7 @@ class ScanRunner:
         self._pause_reason = ""
         self._reference: SpotMeasurement | None = None
         self._writer: ScanWriter | None = None
+        self._written = 0
         self.setup: Setup | None = None
         self.time_axis_s: np.ndarray | None = None
 
@@ -279,7 +444,10 @@ class ScanRunner:
             self._shutdown()
 
     def _finish(self, reason: str = "") -> ScanOutcome:
-        acquired = int(self._writer.acquired.sum()) if self._writer is not None else 0
+        if self._writer is not None and not self._writer.broken:
+            acquired = int(self._writer.acquired.sum())
+        else:       # never (re)opened, or a write was refused: what it held plus what was written since
+            acquired = (self.resume_info.acquired if self.resume_info is not None else 0) + self._written
         return ScanOutcome(self.out_path, self._state, acquired, self.protocol.n_positions, self.events,
                            reason or self._pause_reason if self._state == "paused" else reason)
 
@@ -300,6 +468,7 @@ class ScanRunner:
         if not bench.galvo.is_armed:
             bench.galvo.arm()
         if self.resume_mode:
+            _check_same_setup(self.resume_info, self.setup)
             self._writer = ScanWriter.open_existing(self.out_path)
         else:
             self._writer = ScanWriter.create(
@@ -307,7 +476,8 @@ class ScanRunner:
                 software_version=nlos_lab.__version__, calibration_spot=bench.calibration_spot,
                 background=None if bench.dark_counts_per_bin is None else np.full(
                     (self.setup.n_pixels, self.setup.n_bins), bench.dark_counts_per_bin, np.float32),
-                time_axis_s=self.time_axis_s, ground_truth=bench.ground_truth, attrs=self.file_attrs)
+                time_axis_s=self.time_axis_s, ground_truth=bench.ground_truth,
+                attrs={**bench.provenance, **_device_identities(bench), **self.file_attrs})
 
     def _shutdown(self) -> None:
         try:
@@ -456,6 +626,7 @@ class ScanRunner:
                         recal = failed_in_row >= 2
                 if verdict is None:
                     self._writer.write_position(i, image, jitter_s=jitter, power=power)
+                    self._written += 1
                     self._emit("accepted", i, f"position {i} written", jitter_s=jitter, power=power,
                                image=image, record=True)
                     return True
@@ -495,5 +666,16 @@ class _DeviceFault(Exception):
         self.error = error
 
 
-def _same_protocol(a: Protocol, b: Protocol) -> bool:
-    return (np.array_equal(a.spots_m, b.spots_m) and a.camera == b.camera and a.calibration == b.calibration)
+def check_same_protocol(given: Protocol, info: ResumeInfo) -> None:
+    """A protocol given with a resume must be the stored one (same spots, camera, calibration and simulated
+    scene; its name and output path may differ); otherwise refuse, saying what differs."""
+    stored = info.protocol
+    differs = [what for what, same in (
+        ("laser spots", given.spots_m.shape == stored.spots_m.shape and np.array_equal(given.spots_m, stored.spots_m)),
+        ("camera settings", given.camera == stored.camera),
+        ("calibration checks", given.calibration == stored.calibration),
+        ("simulated scene", given.scene == stored.scene)) if not same]
+    if differs:
+        raise SequencerError(f"the protocol given ({given.name}) conflicts with the one stored in {info.path} "
+                             f"({stored.name}): other {', '.join(differs)}; resume with the stored one (leave out "
+                             "--protocol)")

@@ -197,12 +197,50 @@ def test_no_banner_then_idn_once_means_the_board_was_running(peer_factory):
     assert peer.received.count(b"*IDN?*56\n") == 1
 
 
-def test_no_banner_and_no_idn_reply_is_not_found_after_one_idn(peer_factory):
-    peer = peer_factory([("expect", b"*IDN?*56\n")])
-    with pytest.raises(DeviceNotFoundError, match=r"no GD-2 answered .*\*IDN\?"):
-        driver(peer, banner_timeout_s=0.2, reply_timeout_s=0.2).open()
+def test_no_banner_and_no_idn_reply_is_not_found_after_the_bounded_retries(peer_factory):
+    """Nothing on the port: the *IDN? goes out retries + 1 times, then a not-found error that says so."""
+    peer = peer_factory([("expect", b"*IDN?*56\n")] * 3)
+    with pytest.raises(DeviceNotFoundError,
+                       match=r"no GD-2 answered .*then 3 '\*IDN\?' attempts of 0.2 s each, and nothing came back"):
+        driver(peer, banner_timeout_s=0.2, reply_timeout_s=0.2, retries=2).open()
     peer.finish()
-    assert bytes(peer.received) == b"*IDN?*56\n"
+    assert bytes(peer.received) == b"*IDN?*56\n" * 3
+
+
+RUNNING_IDN = [("expect", b"*IDN?*56\n"), ("send", b"GD2,SN0042,1.3.0*18\n")]
+
+
+def test_running_board_with_a_damaged_first_idn_reply_is_asked_again(peer_factory):
+    """A board already running (no banner) whose first *IDN? reply arrives damaged: the damaged line
+    proves a board is there, so the identity is asked for again and the connect succeeds."""
+    peer = peer_factory([("expect", b"*IDN?*56\n"), ("send", b"GD2,SN0042,1.3.0*19\n")]  # XOR is 18
+                        + RUNNING_IDN + OPEN[3:])
+    with driver(peer, banner_timeout_s=0.3) as g:
+        assert not g.banner_seen
+        assert (g.identity.serial, g.identity.firmware) == ("SN0042", "1.3.0")
+        assert b"GD2,SN0042,1.3.0*19" in g.discarded_lines
+    peer.finish()
+    assert peer.received.count(b"*IDN?*56\n") == 2
+
+
+def test_running_board_with_a_dropped_first_idn_reply_is_asked_again(peer_factory):
+    """A board already running whose first *IDN? reply is lost on the line: resent after the reply
+    timeout, within the normal retries."""
+    peer = peer_factory([("expect", b"*IDN?*56\n")] + RUNNING_IDN + OPEN[3:])
+    with driver(peer, banner_timeout_s=0.3, reply_timeout_s=0.2) as g:
+        assert not g.banner_seen
+        assert g.identity.serial == "SN0042"
+    peer.finish()
+    assert peer.received.count(b"*IDN?*56\n") == 2
+
+
+def test_garbled_idn_replies_on_every_attempt_say_a_device_answers(peer_factory):
+    """Every reply damaged: the error names what happened (garbled answers), not 'no board'."""
+    bad = [("expect", b"*IDN?*56\n"), ("send", b"GD2,SN0042,1.3.0*00\n")]
+    peer = peer_factory(bad * 2)
+    with pytest.raises(DeviceProtocolError, match=r"a device answers on .* damaged on 2 of 2 attempts"):
+        driver(peer, banner_timeout_s=0.2, retries=1).open()
+    peer.finish()
 
 
 def test_reply_with_bad_checksum_is_resent_identically(peer_factory):

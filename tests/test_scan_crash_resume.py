@@ -90,4 +90,5 @@ def test_resume_refuses_a_different_protocol(tmp_path, uninterrupted):
     out = tmp_path / "s.h5"
     assert nlos("scan", "--protocol", str(tmp_path / "p.toml"), "--sim", "--out", str(out)).returncode == 0
     res = nlos("scan", "--protocol", "preview", "--resume", str(out), "--sim")
-    assert res.returncode == 2 and "either --protocol" in res.stderr
+    assert res.returncode == 2 and "conflicts with the one stored in" in res.stderr
+    assert "laser spots" in res.stderr and len(res.stderr.strip().splitlines()) == 1
