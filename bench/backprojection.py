@@ -30,6 +30,15 @@ zeros, which are cheap, so a low share would flatter the throughput). Reported: 
 runs after one warm-up run, wall time and process CPU time (both threads), the system load average.
 
     python bench/backprojection.py [--repeats 5] [--slab 16] [--full]
+
+``--paired`` times the paired kernels instead (its own section of docs/benchmarks.md): a confocal capture of
+64 × 64 spots over 0.8 m × 0.8 m with 2048 bins of 4 ps (random transients, the y-tal convention: bin 0 at
+zero round trip), backprojected by the gather kernel of ``reconstruct/paired.py`` and by the window kernel
+of ``reconstruct/paired_window.py`` (16-voxel groups, a 32-bin window of each transient looked up in
+registers) into (a) the fine grid of a board about 70 cm away (3 mm voxels, as the ``balanced`` preset) and
+(b) the coarse pass's search cube (16 mm voxels, bins summed by 4 as the coarse pass does).
+
+    python bench/backprojection.py --paired [--repeats 5]
 """
 
 from __future__ import annotations
@@ -57,6 +66,7 @@ from nlos_lab.reconstruct.kernel import all_tiles, load_at, tile_terms  # noqa: 
 from nlos_lab.reconstruct.simd import avx512_available  # noqa: E402
 
 SECTION = "Backprojection kernel (bench/backprojection.py)"
+PAIRED_SECTION = "Paired kernel (bench/backprojection.py --paired)"
 
 
 @numba.njit(parallel=True, nogil=True, fastmath=K.FASTMATH, cache=True)
@@ -180,6 +190,80 @@ def timed_round_robin(fns: dict, repeats: int) -> dict:
     return {k: (statistics.median(wall[k]), statistics.median(cpu[k]), wall[k]) for k in fns}
 
 
+def paired_case(time_factor: int, seed: int = 0):
+    """The 64 × 64 × 2048 confocal capture (bins summed by ``time_factor``): spots, r1 = r4, jitter, rows."""
+    from nlos_lab.reconstruct.kernel import pad_images
+
+    n = 64
+    xs = np.linspace(-0.4, 0.4, n)
+    spots = np.stack([*np.meshgrid(xs, xs, indexing="ij"), np.zeros((n, n))], axis=-1).reshape(-1, 3)
+    origin = np.array([0.0, 0.0, 1.0])
+    r1 = np.linalg.norm(spots - origin, axis=1)
+    jitter = -(r1 + r1) / C_M_PER_S                 # y-tal: the window counts the round trip only
+    n_bins, bin_s = 2048 // time_factor, 4e-12 * time_factor
+    rng = np.random.default_rng(seed)
+    images = rng.random((len(spots), 1, n_bins), dtype=np.float32)
+    return spots, r1, jitter, images, pad_images(images), n_bins, bin_s
+
+
+def paired_main(args) -> int:
+    from nlos_lab.reconstruct.paired import paired_rows, run_paired_kernel
+
+    t_start = time.perf_counter()
+    load_before = os.getloadavg()
+    kinds = ["gather", "window"] if avx512_available() else ["gather"]
+    cases = [("fine grid, 3 mm voxels, 2048 bins of 4 ps", 1, ([-0.2, -0.11, 0.65], [0.2, 0.11, 0.72]), 3e-3),
+             ("coarse search cube, 16 mm voxels, 512 bins of 16 ps", 4, ([-0.4, -0.4, 0.0], [0.4, 0.4, 1.2]), 16e-3)]
+    rows = []
+    for label, factor, box, voxel in cases:
+        spots, r1, jitter, images, padded, n_bins, bin_s = paired_case(factor)
+        grid = VoxelGrid.from_world_box(*box, voxel)
+        up = grid.n_voxels * len(spots)
+        inputs = {k: paired_rows(images, 1.0, grid.voxel_size, bin_s, kernel=k) for k in kinds}
+        ran = {}
+
+        def run(kind, grid=grid, spots=spots, r1=r1, jitter=jitter, n_bins=n_bins, bin_s=bin_s, inputs=inputs,
+                ran=ran):
+            heat = np.zeros(grid.n_voxels)
+            ran[kind] = run_paired_kernel(heat, grid, spots, spots, r1, r1, jitter, inputs[kind], n_bins, 0.0, bin_s,
+                                          1.0, kernel=kind).kernel
+            return heat
+
+        results = timed_round_robin({k: (lambda k=k: run(k)) for k in kinds}, args.repeats)
+        for kind, (wall, cpu, all_wall) in results.items():
+            print(f"{label}: {kind} (ran {ran[kind]}) {wall:.3f} s {up / wall / 1e9:.2f} G/s (cpu {cpu:.3f} s; runs "
+                  f"{', '.join(f'{w:.2f}' for w in all_wall)})", flush=True)
+            rows.append([f"64 × 64 confocal × {n_bins}, {'×'.join(map(str, grid.shape))} voxels ({label})",
+                         f"{kind} (ran: {ran[kind]})", f"{wall:.3f}", f"{up / 1e9:.2f}", f"{up / wall / 1e9:.2f}",
+                         f"{up / cpu / 1e9:.2f}", f"{results['gather'][0] / wall:.2f}"])
+    load_after = os.getloadavg()
+    total = time.perf_counter() - t_start
+    table = markdown_table(["case", "kernel", "time s", "G updates", "G upd/s", "G upd per CPU-s", "× gather"], rows)
+    print(table)
+    if args.no_write:
+        return 0
+    body = "\n".join([
+        f"Machine: {machine_line()}. Written by `python bench/backprojection.py --paired --repeats {args.repeats}` "
+        f"in {total:.0f} s. Load average (1, 5, 15 min) before {load_before[0]:.2f}, {load_before[1]:.2f}, "
+        f"{load_before[2]:.2f}, after {load_after[0]:.2f}, {load_after[1]:.2f}, {load_after[2]:.2f}: the 2 cores "
+        "are shared with other work, so wall times carry tens of percent of noise; *G upd per CPU-s* (process CPU "
+        "time, both threads) is less sensitive to it.",
+        "",
+        "A confocal capture of 64 × 64 spots over 0.8 m with 2048 bins of 4 ps (random transients, bin 0 at zero "
+        "round trip, as y-tal stores confocal captures), α = 1; medians of the runs after a warm-up run, the "
+        "kernels taking turns. *gather*: `paired.backproject_paired_tiles` (16 × 16 voxel tiles, two 32-bit-index "
+        "gathers per voxel and measurement); *window*: `paired_window.backproject_paired_windows` (4 × 4 voxel "
+        "groups as the vector lanes, a 32-bin window of the transient from a bound on the group's spread, two "
+        "in-register permutations), chosen automatically where AVX-512 exists and the group's paths fit the "
+        "window (else the gather kernel runs: *ran*).",
+        "",
+        table,
+    ])
+    update_section(PAIRED_SECTION, body)
+    print(f"wrote the section of docs/benchmarks.md in {total:.0f} s")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5, help="timed runs per kernel (the median is reported)")
@@ -187,7 +271,10 @@ def main(argv=None) -> int:
     ap.add_argument("--slab", type=int, default=16, help="w-layers of the 162³ grid timed (the rest extrapolated)")
     ap.add_argument("--full", action="store_true", help="time the whole 162³ grid once (about a minute)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
+    ap.add_argument("--paired", action="store_true", help="time the paired kernels instead (their own section)")
     args = ap.parse_args(argv)
+    if args.paired:
+        return paired_main(args)
     window = avx512_available()
     if not window:
         print("no AVX-512F on this CPU: the window kernel is not measured", flush=True)

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
@@ -9,8 +11,10 @@ from nlos_lab.reconstruct.backprojection import backproject_scan
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.kernel import pad_images
 from nlos_lab.reconstruct.measurements import NonFiniteDataError
-from nlos_lab.reconstruct.paired import PairedBackprojector, run_paired_kernel
+from nlos_lab.reconstruct.paired import PairedBackprojector, run_paired_kernel, selected_paired_kernel
+from nlos_lab.reconstruct.paired_window import MARGIN_BINS, group_half_span, window_fits
 from nlos_lab.reconstruct.reference import reference_backprojection
+from nlos_lab.reconstruct.simd import avx512_available
 from nlos_lab.reconstruct.synthetic import point_images
 from nlos_lab.scan import Scan
 
@@ -162,3 +166,149 @@ def test_bench_far_from_the_wall_keeps_sub_bin_accuracy():
     ref = _reference(far, grid, images, np.zeros(8), 1.0)
     assert ref.max() > 0
     assert np.max(np.abs(bp.heatmap - ref)) <= 2e-5 * np.max(np.abs(ref))
+
+
+# --- the window kernel (AVX-512): in-register lookups over a 32-bin window per 16-voxel group ------------------
+
+def _window_case(rng, m, confocal, voxel_m, bin_s, n_bins=160, shape=(9, 7, 5), tilt=0.3):
+    """``m`` measurements over a 40 cm wall, a rotated grid of ``shape`` voxels of ``voxel_m`` about 25 cm away,
+    the window placed so that some paths fall before it and some after."""
+    lasers = np.c_[rng.uniform(-0.2, 0.2, (m, 2)), np.zeros(m)]
+    sensors = lasers.copy() if confocal else np.c_[rng.uniform(-0.2, 0.2, (m, 2)), np.zeros(m)]
+    b, c = np.array([0.3, 0.1, 0.6]), np.array([-0.3, 0.0, 0.5])
+    axes = _rotation(tilt)
+    half = 0.5 * np.asarray(shape) * voxel_m
+    grid = VoxelGrid.from_extent(axes, np.array([0.0, 0.0, 0.25]) - half, np.array([0.0, 0.0, 0.25]) + half,
+                                 voxel_m)
+    r = [np.linalg.norm(lasers - b, axis=1) + np.linalg.norm(lasers - s, axis=1) + np.linalg.norm(sensors - s, axis=1)
+         + np.linalg.norm(sensors - c, axis=1) for s in grid.corners()]
+    mid = 0.5 * (float(np.min(r)) + float(np.max(r)))
+    t0 = mid / C_M_PER_S - 0.5 * n_bins * bin_s
+    setup = Setup(b, c, sensors, lasers, np.array([0.0, 0.0, 1.0]), TimeWindow(t0, bin_s, n_bins))
+    images = rng.uniform(0.0, 1.0, (m, 1, n_bins)).astype(np.float32)
+    jitter = rng.uniform(-3 * bin_s, 3 * bin_s, m)
+    return setup, grid, images, jitter
+
+
+def _run(setup, grid, images, jitter, kernel, alpha=1.0):
+    heat = np.zeros(grid.n_voxels)
+    ran = run_paired_kernel(heat, grid, setup.laser_spots, setup.wall_pixels, setup.r1(), setup.r4(), jitter,
+                            pad_images(images), setup.n_bins, setup.time_start_s, setup.time_bin_s, alpha,
+                            kernel=kernel)
+    return heat.reshape(grid.shape), ran.kernel
+
+
+needs_avx512 = pytest.mark.skipif(not avx512_available(), reason="the window kernel needs a CPU with AVX-512F")
+
+
+@needs_avx512
+@pytest.mark.parametrize("confocal", [True, False])
+def test_window_kernel_matches_the_reference(confocal):
+    """Fine voxels (3 mm) at 4 ps bins, a rotated grid whose sides are not multiples of the 4 × 4 groups,
+    paths before, inside and after the window: the window kernel equals the definition (the path to the voxel
+    centre, linear interpolation between bin centres, zero outside the window, weight r2·r3) to float32
+    accuracy, as the gather kernel does."""
+    rng = np.random.default_rng(21 + int(confocal))
+    setup, grid, images, jitter = _window_case(rng, 12, confocal, 0.003, 4e-12, n_bins=64)
+    heat, ran = _run(setup, grid, images, jitter, "window")
+    assert ran == "window"
+    ref = _reference(setup, grid, images, jitter, 1.0)
+    centres = grid.centres().reshape(-1, 3)
+    paths = (setup.r1() + setup.r4() + np.linalg.norm(centres[:, None] - setup.laser_spots, axis=2)
+             + np.linalg.norm(centres[:, None] - setup.wall_pixels, axis=2))
+    bins = (paths / C_M_PER_S + jitter - setup.time_start_s) / setup.time_bin_s
+    assert np.any(bins < -1) and np.any(bins > setup.n_bins + 1) and ref.max() > 0   # paths before and after it
+    # the bin offsets here are ~1000 bins, where float32 resolves 6e-5 bin: both kernels are that close
+    gathered, _ = _run(setup, grid, images, jitter, "gather")
+    for result in (heat, gathered):
+        np.testing.assert_allclose(result / ref.max(), ref / ref.max(), rtol=0, atol=6e-5)
+
+
+@needs_avx512
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(voxel_mm=st.floats(0.5, 12.0), bin_ps=st.floats(1.0, 16.0), tilt=st.floats(-0.8, 0.8),
+       confocal=st.booleans(), nu=st.integers(1, 11), nv=st.integers(1, 11), seed=st.integers(0, 2**16))
+def test_window_kernel_on_random_geometry(voxel_mm, bin_ps, tilt, confocal, nu, nv, seed):
+    """Random voxel sizes, bin widths, grid orientations and sizes: where the 4 × 4 groups fit the window the
+    window kernel runs, else the gather kernel; either way the result equals the definition to float32
+    accuracy, and the two kernels agree to the float32 resolution of the bin offsets (thousands of bins at
+    the finest bins, where the gather kernel rounds the offset plus path term at that magnitude)."""
+    rng = np.random.default_rng(seed)
+    setup, grid, images, jitter = _window_case(rng, 24, confocal, voxel_mm * 1e-3, bin_ps * 1e-12, n_bins=96,
+                                               shape=(nu, nv, 3), tilt=tilt)
+    heat, ran = _run(setup, grid, images, jitter, "window")
+    fits = window_fits(grid.voxel_size, 1.0 / (C_M_PER_S * setup.time_bin_s))
+    assert ran == ("window" if fits else "gather")
+    ref = _reference(setup, grid, images, jitter, 1.0)
+    # the scale of the sums: every path's weight r2·r3 times the transients' largest value (1), summed
+    centres = grid.centres().reshape(-1, 3)
+    weights = (np.linalg.norm(centres[:, None] - setup.laser_spots, axis=2)
+               * np.linalg.norm(centres[:, None] - setup.wall_pixels, axis=2))
+    scale = float(weights.sum(axis=1).max())
+    # the per-measurement bin offsets are stored in float32 (both kernels): at 1 ps bins they are ~3000 bins,
+    # resolved to 2.4e-4 bin, and the random transients change by up to their whole value per bin
+    offsets = (setup.r1() + setup.r4()) / (C_M_PER_S * setup.time_bin_s) - setup.time_start_s / setup.time_bin_s
+    atol = max(3e-5, float(np.spacing(np.float32(np.max(np.abs(offsets))))))
+    np.testing.assert_allclose(heat / scale, ref / scale, rtol=0, atol=atol)
+    gathered, _ = _run(setup, grid, images, jitter, "gather")
+    np.testing.assert_allclose(heat / scale, gathered / scale, rtol=0, atol=atol)
+
+
+@needs_avx512
+def test_window_kernel_incremental_equals_batch():
+    """Measurements added one at a time sum to the batch's heatmap (float64 accumulation across calls)."""
+    rng = np.random.default_rng(5)
+    setup, grid, images, jitter = _window_case(rng, 9, True, 0.003, 4e-12, n_bins=64)
+    batch = PairedBackprojector(setup, grid)
+    batch.add_positions(range(9), list(images), jitter)
+    one = PairedBackprojector(setup, grid)
+    for n in range(9):
+        one.add_position(n, images[n], jitter[n])
+    np.testing.assert_allclose(one.heatmap, batch.heatmap, rtol=1e-6, atol=1e-6 * batch.heatmap.max())
+
+
+def test_paired_kernel_choice(monkeypatch):
+    """The window kernel where AVX-512 exists, α = 1 and the groups fit the window; NLOS_KERNEL=gather, another
+    α, or coarse voxels at fine bins choose the gather kernel."""
+    fine, coarse = np.full(3, 0.003), np.full(3, 0.03)
+    monkeypatch.delenv("NLOS_KERNEL", raising=False)
+    expected = "window" if avx512_available() else "gather"
+    assert selected_paired_kernel(1.0, voxel_size=fine, time_bin_s=4e-12) == expected
+    assert selected_paired_kernel(0.5, voxel_size=fine, time_bin_s=4e-12) == "gather"
+    assert selected_paired_kernel(1.0, voxel_size=coarse, time_bin_s=2e-12) == "gather"
+    monkeypatch.setenv("NLOS_KERNEL", "gather")
+    assert selected_paired_kernel(1.0, voxel_size=fine, time_bin_s=4e-12) == "gather"
+
+
+def test_group_bound_holds():
+    """Every voxel of a 4 × 4 group is within the bound of the group centre's bin position, for spots anywhere
+    (the bound the window kernel's window start relies on)."""
+    rng = np.random.default_rng(9)
+    size = np.array([0.004, 0.003, 0.005])
+    inv = 1.0 / (C_M_PER_S * 4e-12)
+    offsets = np.array([[(i - 1.5) * size[0], (j - 1.5) * size[1], 0.0] for i in range(4) for j in range(4)])
+    centre = np.array([0.01, -0.02, 0.3])
+    spots = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)]
+    r_c = np.linalg.norm(spots - centre, axis=1)
+    r = np.linalg.norm(spots[:, None, :] - (centre + offsets)[None], axis=2)
+    spread = np.max(np.abs(2 * (r - r_c[:, None])) * inv)
+    assert spread <= group_half_span(size, inv) - MARGIN_BINS + 1e-9
+    assert spread > 0.8 * (group_half_span(size, inv) - MARGIN_BINS)       # and it is not loose
+
+
+@needs_avx512
+def test_window_kernel_blocks_do_not_change_the_sum():
+    """Blocks of 7 or 100 measurements (not multiples of the 16 measurements whose windows are placed at once,
+    the last one short) give the default's heatmap to float32 rounding."""
+    rng = np.random.default_rng(11)
+    setup, grid, images, jitter = _window_case(rng, 37, True, 0.003, 4e-12, n_bins=64)
+    results = []
+    for block in (None, 7, 100):
+        heat = np.zeros(grid.n_voxels)
+        ran = run_paired_kernel(heat, grid, setup.laser_spots, setup.wall_pixels, setup.r1(), setup.r4(), jitter,
+                                pad_images(images), setup.n_bins, setup.time_start_s, setup.time_bin_s, 1.0,
+                                block=block, kernel="window")
+        assert ran.kernel == "window"
+        results.append(heat)
+    for heat in results[1:]:
+        np.testing.assert_allclose(heat, results[0], rtol=0, atol=2e-6 * results[0].max())

@@ -105,7 +105,8 @@ def test_far_object_and_far_bench_keep_path_precision():
 
 
 def test_saturated_16bit_images():
-    """Every pixel at 65535 counts: sums stay finite (float64 accumulation) and match the reference."""
+    """Every pixel at 65535 counts: sums stay finite (float64 accumulation) and match the reference; the
+    whole reconstruction refuses such a scan with the saturation check's message instead of a surface."""
     setup = setup_for(n_positions=3, n_pixels=8)
     images = np.full((3, 8, setup.n_bins), np.iinfo(np.uint16).max, dtype=np.uint16)
     scan = scan_of(setup, images)
@@ -113,7 +114,8 @@ def test_saturated_16bit_images():
     heat = heat_of(setup, grid, scan.corrected_images(), scan.jitter_s)
     ref = reference(setup, grid, images.astype(np.float64), np.zeros(3))
     np.testing.assert_allclose(heat, ref, rtol=0, atol=2e-5 * ref.max())
-    assert_all_finite(reconstruct(scan, ReconParams(voxel_size_m=0.005), box=BOX))
+    with pytest.raises(ReconstructionError, match="saturated"):
+        reconstruct(scan, ReconParams(voxel_size_m=0.005), box=BOX)
 
 
 def test_all_zero_images():
@@ -214,3 +216,77 @@ def test_empty_boxes_are_rejected(box):
         reconstruct(scan, ReconParams(), box=box)
     with pytest.raises(InvalidParameterError, match="positive integers"):
         VoxelGrid(origin=[0, 0, 0], axes=np.eye(3), voxel_size=0.01, shape=(4, 0, 4))
+
+
+def _fk_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("nlos_lab.reconstruct.fk") is not None
+
+
+NEW_METHODS = ["phasor", pytest.param("fk", marks=pytest.mark.skipif(
+    not _fk_available(), reason="f-k migration (nlos_lab/reconstruct/fk.py) is not in this tree yet"))]
+
+
+def _confocal_scan(images_of):
+    """A small confocal capture on a planar 6 × 6 grid (what f-k needs; phasor takes it too)."""
+    xs = np.linspace(-0.1, 0.1, 6)
+    spots = np.stack([*np.meshgrid(xs, xs, indexing="ij"), np.zeros((6, 6))], axis=-1).reshape(-1, 3)
+    setup = Setup([0.1, 0.0, 0.6], [-0.1, 0.0, 0.6], spots, spots, [0, 0, 1.0], TimeWindow(0.0, 4e-12, 1))
+    d = setup.path_lengths(np.array([0.0, 0.0, 0.25])).diagonal()
+    setup = setup.with_window(TimeWindow(d.min() / 299_792_458.0 - 40 * 4e-12, 4e-12, 128))
+    n = len(spots)
+    return Scan(setup=setup, images=images_of((n, 1, 128)), acquired=np.ones(n, bool), jitter_s=np.zeros(n),
+                power=np.ones(n), layout="paired")
+
+
+def _scan_for(method, images_of):
+    if method == "fk":
+        return _confocal_scan(images_of)
+    setup = setup_for(n_positions=3, n_pixels=8)
+    return scan_of(setup, images_of((3, 8, setup.n_bins)))
+
+
+@pytest.mark.parametrize("method", NEW_METHODS)
+def test_new_methods_on_all_zero_images(method):
+    """No signal: zero volume and confidence, no points, for phasor and f-k as for backprojection."""
+    scan = _scan_for(method, lambda shape: np.zeros(shape, dtype=np.uint16))
+    recon = reconstruct(scan, ReconParams(voxel_size_m=0.005, method=method), box=BOX)
+    assert_all_finite(recon)
+    assert not recon.heatmap.any() and not recon.confidence.any()
+    assert len(recon.points) == 0 and np.all(np.isnan(recon.depth_map))
+
+
+@pytest.mark.parametrize("method", NEW_METHODS)
+def test_new_methods_on_saturated_images(method):
+    """Every fifth bin clipped at 65535 counts (below the share the saturation check refuses), the rest
+    zero: finite stages, non-negative magnitude."""
+    def images_of(shape):
+        img = np.zeros(shape, dtype=np.uint16)
+        img[..., ::5] = np.iinfo(np.uint16).max
+        return img
+
+    scan = _scan_for(method, images_of)
+    recon = reconstruct(scan, ReconParams(voxel_size_m=0.005, method=method), box=BOX)
+    assert_all_finite(recon)
+    assert recon.heatmap.min() >= 0
+
+
+@pytest.mark.parametrize("method", NEW_METHODS)
+def test_new_methods_on_a_single_hot_bin(method):
+    """One bin of one measurement at 65535, the rest zero: a finite volume with signal somewhere."""
+    def images_of(shape):
+        img = np.zeros(shape, dtype=np.uint16)
+        img[0, 0, shape[2] // 2] = np.iinfo(np.uint16).max
+        return img
+
+    recon = reconstruct(_scan_for(method, images_of), ReconParams(voxel_size_m=0.005, method=method), box=BOX)
+    assert_all_finite(recon)
+    assert recon.heatmap.max() > 0 and recon.heatmap.min() >= 0
+
+
+def test_phasor_wavelength_shorter_than_two_bins_is_refused():
+    """2 ps bins hold 0.6 mm of path: a 1 mm virtual wavelength is refused with the limit in the message."""
+    scan = _scan_for("phasor", lambda shape: np.ones(shape, dtype=np.uint16))
+    with pytest.raises(InvalidParameterError, match=r"shorter than two time bins.*--wavelength 0\.0012"):
+        reconstruct(scan, ReconParams(method="phasor", wavelength_m=1e-3), box=BOX)

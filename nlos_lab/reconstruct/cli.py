@@ -2,7 +2,8 @@
 
 The lead's ``nlos_lab/cli.py`` adds the sub-command with :func:`add_arguments` and calls :func:`run`.
 Besides the reconstruction file, the surface points are written as ASCII PLY next to it
-(``recon.h5`` → ``recon.ply``). Progress goes to stderr, the summary to stdout; bad input exits with
+(``recon.h5`` → ``recon.ply``), and with ``--figure`` the figure of ``nlos-lab plot`` (``recon.png``,
+``nlos_lab.figures``). Progress goes to stderr, the summary to stdout; bad input exits with
 status 2 and one line on stderr, a failed reconstruction with status 1.
 """
 
@@ -13,6 +14,7 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 
 from nlos_lab.errors import InvalidParameterError, NlosLabError
 
@@ -33,9 +35,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--downsample", metavar="N", default=None,
                         help="fine-pass input downsampling: sum groups of N pixels and N time bins "
                              "(integer >= 1; overrides the preset)")
+    parser.add_argument("--method", default="bp", metavar="NAME",
+                        help="bp (backprojection with the -d2/dw2 filter, the paper's; default), phasor "
+                             "(phasor-field virtual waves; any capture) or fk (f-k migration; confocal captures "
+                             "on a planar grid)")
+    parser.add_argument("--wavelength", metavar="M", default=None,
+                        help="phasor: virtual wavelength in metres (default: 4 fine voxels, at least 4 time "
+                             "bins of path length), e.g. 0.012")
+    parser.add_argument("--cycles", metavar="N", default=None,
+                        help="phasor: cycles of the virtual pulse within its Gaussian envelope (number from 1 "
+                             "to 100; default 3)")
     parser.add_argument("--box", nargs=6, metavar=("X0", "X1", "Y0", "Y1", "Z0", "Z1"), default=None,
-                        help="reconstruct this world-frame box (metres; z is the distance from the wall) and "
-                             "skip the coarse pass that otherwise finds the object")
+                        help="reconstruct this world-frame box (metres; z is the distance from the wall, so "
+                             "Z0 > 0: the hidden side) and skip the coarse pass that otherwise finds the object")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing reconstruction file (and its .ply and figure); without it an "
+                             "existing output is refused before any work")
+    parser.add_argument("--figure", action="store_true",
+                        help="also draw the reconstruction's figure beside it (recon.h5 -> recon.png, 2000 px "
+                             "wide): depth map and confidence projections in world-frame mm, as nlos-lab plot")
 
 
 def parse_args(argv) -> argparse.Namespace:
@@ -69,6 +87,22 @@ def _params(args):
         if not text.isdigit() or int(text) < 1:
             raise InvalidParameterError(f"--downsample must be an integer >= 1, got {args.downsample!r}")
         params = params.with_(pixel_factor=int(text), time_factor=int(text))
+    method = getattr(args, "method", None)
+    if method is not None:
+        from nlos_lab.reconstruct.params import METHODS
+        if method not in METHODS:
+            raise InvalidParameterError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+        params = params.with_(method=method)
+    if getattr(args, "wavelength", None) is not None:
+        wavelength = _number(args.wavelength, "--wavelength")
+        if wavelength <= 0:
+            raise InvalidParameterError(f"--wavelength must be a positive length in metres, got {args.wavelength}")
+        params = params.with_(wavelength_m=wavelength)
+    if getattr(args, "cycles", None) is not None:
+        cycles = _number(args.cycles, "--cycles")
+        if not 1 <= cycles <= 100:
+            raise InvalidParameterError(f"--cycles must be a number of cycles from 1 to 100, got {args.cycles}")
+        params = params.with_(pulse_cycles=cycles)
     box = None
     if args.box is not None:
         box = [_number(v, f"--box {name}") for v, name in zip(args.box, ("X0", "X1", "Y0", "Y1", "Z0", "Z1"),
@@ -77,7 +111,17 @@ def _params(args):
             if box[2 * k + 1] <= box[2 * k]:
                 raise InvalidParameterError(
                     f"--box is empty along {axis}: {axis}1 = {box[2 * k + 1]} m is not above {axis}0 = {box[2 * k]} m")
+        if box[4] <= 0:
+            raise InvalidParameterError(
+                f"--box Z0 = {box[4]} m is at or behind the relay wall (z = 0); the hidden scene is at z > 0, so the "
+                "box must start in front of the wall (Z0 > 0 m)")
     return params, box
+
+
+def params_from_args(args):
+    """``(ReconParams, box or None)`` exactly as :func:`run` derives them from parsed ``args``; raises
+    InvalidParameterError on a bad value. ``nlos-lab sweep`` checks and describes its tasks with it."""
+    return _params(args)
 
 
 def _fail(message: str, code: int) -> int:
@@ -96,11 +140,30 @@ def run(args) -> int:
         selected_kernel()          # a bad NLOS_KERNEL is refused before any work
     except InvalidParameterError as err:
         return _fail(str(err), EXIT_BAD_INPUT)
+    figure_path = _figure_path(args)
+    # the figure follows the reconstruction file: replaced where the command replaces it, else refused up front
+    replace_figure = getattr(args, "overwrite", True)
+    if figure_path is not None and figure_path.resolve() == Path(args.out).resolve():
+        return _fail(f"--figure would draw over the reconstruction file {args.out}; give --out an extension "
+                     f"other than .png (e.g. .h5)", EXIT_BAD_INPUT)
+    if figure_path is not None and figure_path.exists() and not replace_figure:
+        return _fail(f"{figure_path} already exists; refusing to overwrite the figure (remove it or add "
+                     f"--overwrite)", EXIT_BAD_INPUT)
+    problem = _output_problem(args)
+    if problem:
+        return _fail(problem, EXIT_BAD_INPUT)
     try:
         from nlos_lab.ytal import load_capture
         scan = load_capture(args.scan)
     except (NlosLabError, OSError) as err:
         return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)
+    problem = _downsample_problem(args, scan)
+    if problem:
+        return _fail(problem, EXIT_BAD_INPUT)
+    n_acquired, n_total = _acquired_of(scan)
+    if 0 < n_acquired < n_total:
+        print(f"warning: {args.scan} is a partial scan: {n_acquired}/{n_total} positions acquired; the reconstruction "
+              "uses those only (finish the scan with nlos-lab scan --resume)", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
 
     def progress(msg: str) -> None:
@@ -112,6 +175,8 @@ def run(args) -> int:
         return _fail(str(err), EXIT_BAD_INPUT)
     except NlosLabError as err:
         return _fail(str(err), EXIT_FAILED)
+    recon.parameters["positions_total"] = n_total
+    recon.parameters["partial_scan"] = bool(n_acquired < n_total)
     ply_path = os.path.splitext(args.out)[0] + ".ply"
     try:
         write_reconstruction(args.out, recon)
@@ -132,5 +197,71 @@ def run(args) -> int:
               f"from the wall")
     else:
         print("  surface: no point above the confidence threshold")
+    from nlos_lab.saturation import saturation_warning
+    warning = saturation_warning(recon.parameters.get("saturation"))
+    if warning:
+        print(warning)
     print(f"  wrote {args.out} and {ply_path}")
+    if figure_path is not None:
+        from nlos_lab.figures import write_figure
+        try:
+            write_figure(recon, figure_path, overwrite=True, recon_name=os.path.basename(args.out))
+        except NlosLabError as err:
+            return _fail(f"the reconstruction is written, but its figure is not: {err}", EXIT_FAILED)
+        print(f"  wrote {figure_path}")
     return 0
+
+
+MIN_PIXEL_GROUPS = 8
+MIN_TIME_BINS = 32
+"""``--downsample N`` must leave at least this many pixel groups (streak layout) and time bins: fewer cannot
+place a surface (a 512-bin, 2 ps sweep summed by 16 still has 32 ps bins, about 1 cm of path)."""
+
+
+def _output_problem(args) -> str | None:
+    """Why the outputs cannot be written, checked before any work: a missing folder, or a file already there
+    without ``--overwrite``."""
+    out = Path(args.out)
+    folder = out.parent
+    if not folder.is_dir():
+        return f"the folder of --out ({folder}) does not exist; create it first"
+    if not os.access(folder, os.W_OK):
+        return f"cannot write into the folder of --out ({folder}): permission denied"
+    if not getattr(args, "overwrite", False):
+        for path in (out, Path(os.path.splitext(args.out)[0] + ".ply")):
+            if path.exists():
+                return (f"{path} already exists; refusing to overwrite it (remove it, pick another --out or add "
+                        "--overwrite)")
+    return None
+
+
+def _downsample_problem(args, scan) -> str | None:
+    """A ``--downsample`` factor that leaves too few pixel groups or time bins of this scan to reconstruct."""
+    if args.downsample is None:
+        return None
+    factor = int(str(args.downsample))
+    n_pixels, n_bins = int(scan.setup.n_pixels), int(scan.setup.n_bins)
+    paired = getattr(scan, "is_paired", False) or n_pixels == 1
+    limits = [n_bins // MIN_TIME_BINS] + ([] if paired else [n_pixels // MIN_PIXEL_GROUPS])
+    allowed = max(1, min(limits))
+    if factor <= allowed:
+        return None
+    what = f"{n_bins // factor} time bins of {n_bins}" + ("" if paired else f" and {n_pixels // factor} pixel groups "
+                                                                          f"of {n_pixels}")
+    need = f"at least {MIN_TIME_BINS} time bins" + ("" if paired else f" and {MIN_PIXEL_GROUPS} pixel groups")
+    return f"--downsample {factor} leaves {what}; a reconstruction needs {need}: at most {allowed} for this scan"
+
+
+def _acquired_of(scan) -> tuple[int, int]:
+    import numpy as np
+
+    acquired = np.asarray(scan.acquired, dtype=bool).reshape(-1)
+    return int(acquired.sum()), int(acquired.size)
+
+
+def _figure_path(args):
+    """Where ``--figure`` draws: beside the reconstruction file, with .png; None without ``--figure``."""
+    if not getattr(args, "figure", False):
+        return None
+    from nlos_lab.figures import figure_path_for
+    return figure_path_for(args.out)

@@ -28,10 +28,11 @@ from scipy import ndimage
 
 from nlos_lab.errors import InvalidParameterError, ReconstructionError
 from nlos_lab.geometry import C_M_PER_S, Setup
+from nlos_lab.reconstruct.filters import normalised
 from nlos_lab.reconstruct.grid import VoxelGrid, check_voxel_size, wall_frame
 
 SEARCH_SIZE_M = (0.40, 0.40, 0.40)
-
+MAX_DEPTH_FACTOR = 3.0      # the search volume reaches at most this many times its nominal depth
 
 # fastmath lets LLVM vectorise the square roots and the min/max reductions (the inputs are finite geometry)
 @numba.njit(parallel=True, nogil=True, fastmath=True, cache=True)
@@ -113,11 +114,28 @@ def wall_centre(setup: Setup) -> np.ndarray:
     return (pts.min(axis=0) + pts.max(axis=0)) / 2
 
 
+def reach_depth_m(setup: Setup, jitter_s=None) -> float:
+    """An upper bound (m) on the distance from the wall of any point the time window can record.
+
+    A point at distance z from the wall has r2 ≥ z and r3 ≥ z, so every path through it is at least
+    min r1 + min r4 + 2z long; beyond (longest recordable path − min r1 − min r4) / 2 nothing is reachable.
+    """
+    _, w_hi = window_path_range(setup, jitter_s)
+    r4 = np.linalg.norm(setup.wall_pixels - setup.camera_origin, axis=1)
+    return max(0.0, (w_hi - float(setup.r1().min()) - float(r4.min())) / 2.0)
+
+
 def search_grid(setup: Setup, voxel_size: float, *, size_m=SEARCH_SIZE_M, jitter_s=None) -> VoxelGrid:
-    """The coarse grid: the search cube in front of the wall, cut to the bounding box of reachable voxels."""
+    """The coarse grid: the search cube in front of the wall, cut to the bounding box of reachable voxels.
+
+    The cube reaches at least as deep as the time window can record (:func:`reach_depth_m`, at most
+    :data:`MAX_DEPTH_FACTOR` times its size): an object the window records beyond the cube's nominal depth
+    is still searched, so the fine grid can contain all of it.
+    """
     axes = wall_frame(setup.wall_normal)
     centre = wall_centre(setup) @ axes.T
-    size = np.asarray(size_m, dtype=np.float64)
+    size = np.array(size_m, dtype=np.float64)
+    size[2] = max(size[2], min(reach_depth_m(setup, jitter_s), MAX_DEPTH_FACTOR * size[2]))
     lo = np.array([centre[0] - size[0] / 2, centre[1] - size[1] / 2, centre[2]])
     hi = np.array([centre[0] + size[0] / 2, centre[1] + size[1] / 2, centre[2] + size[2]])
     cube = VoxelGrid.from_extent(axes, lo, hi, voxel_size)
@@ -158,6 +176,13 @@ def object_voxels(conf: np.ndarray, grid: VoxelGrid, threshold: float, heat: np.
     few laser positions are scanned: their second derivative is strong but the ellipsoids of only some
     positions meet there, so their heat stays well below a real surface's.
     """
+    idx = np.argwhere(object_mask(conf, threshold, heat, min_heat))
+    return grid.voxel_to_world(idx).reshape(-1, 3), conf[tuple(idx.T)]
+
+
+def object_mask(conf: np.ndarray, threshold: float, heat: np.ndarray | None = None,
+                min_heat: float = 0.0) -> np.ndarray:
+    """(nu, nv, nw) bool: the object's voxels of :func:`object_voxels`."""
     mask = conf >= threshold
     if heat is not None and min_heat > 0 and mask.any():
         labels, n = ndimage.label(ndimage.binary_dilation(mask, structure=np.ones((3, 3, 3))),
@@ -167,8 +192,32 @@ def object_voxels(conf: np.ndarray, grid: VoxelGrid, threshold: float, heat: np.
         top = float(np.max(heat))
         keep = np.flatnonzero(np.asarray(peak) >= min_heat * top) + 1 if top > 0 else np.zeros(0, int)
         mask = np.isin(labels, keep)
-    idx = np.argwhere(mask)
-    return grid.voxel_to_world(idx).reshape(-1, 3), conf[tuple(idx.T)]
+    return mask
+
+
+def extent_voxels(core: np.ndarray, filtered: np.ndarray, grid: VoxelGrid, grow_v: float,
+                  heat: np.ndarray | None = None, min_heat: float = 0.0) -> np.ndarray:
+    """World positions (K, 3) of the voxels the fine grid must contain: the object's voxels (``core``, bool)
+    and every voxel connected to them (26-neighbourhood) whose normalised filtered value V reaches ``grow_v``
+    and, with ``heat`` given, whose heat reaches ``min_heat`` times the maximum.
+
+    The confidence keeps a surface only where V ≥ V0 of the *global* maximum, so the dimmer parts of an
+    extended object (the far end of a tilted board) fail it at the coarse voxels although the fine pass
+    recovers them; their V still stands above the background, they are connected to the confident part,
+    and their heat stays near the object's (measured on the tilted boards of tests/test_recon_grid_extent.py:
+    V 0.18–0.3, heat 0.56–0.71 of the maximum). The heat condition is the ghost test of
+    :func:`object_voxels`: the arcs beside a compact patch have V above ``grow_v`` too but far less heat, and
+    growing into them only enlarged the grid and let their ghosts in. ``grow_v`` ≤ 0: the core alone.
+    """
+    mask = np.asarray(core, dtype=bool)
+    if grow_v > 0 and mask.any():
+        low = normalised(filtered) >= grow_v
+        if heat is not None and min_heat > 0:
+            low &= np.asarray(heat) >= min_heat * float(np.max(heat))
+        labels, _ = ndimage.label(low | mask, structure=np.ones((3, 3, 3)))
+        keep = np.unique(labels[mask])
+        mask = np.isin(labels, keep[keep > 0])
+    return grid.voxel_to_world(np.argwhere(mask)).reshape(-1, 3)
 
 
 def principal_axes(points: np.ndarray, weights: np.ndarray, wall_normal) -> np.ndarray:
@@ -193,8 +242,11 @@ def principal_axes(points: np.ndarray, weights: np.ndarray, wall_normal) -> np.n
 
 
 def fine_grid(points: np.ndarray, weights: np.ndarray, coarse: VoxelGrid, wall_normal, voxel_size,
-              margin_m: float, orient: str = "pca") -> VoxelGrid:
-    """The fine grid around the object's coarse voxels (oriented by ``orient``: "pca" or "wall")."""
+              margin_m: float, orient: str = "pca", extent_points: np.ndarray | None = None) -> VoxelGrid:
+    """The fine grid around the object's coarse voxels (oriented by ``orient``: "pca" or "wall").
+
+    ``points``/``weights`` orient it; along every axis its extent covers ``points`` and ``extent_points``
+    (:func:`extent_voxels`), each grown by half a coarse voxel's diagonal plus ``margin_m``."""
     if orient not in ("pca", "wall"):
         raise InvalidParameterError(f"unknown grid orientation {orient!r}; choose 'pca' or 'wall'")
     if len(points) == 0:
@@ -202,6 +254,7 @@ def fine_grid(points: np.ndarray, weights: np.ndarray, coarse: VoxelGrid, wall_n
                                   "give the volume with --box")
     size = check_voxel_size(voxel_size)
     axes = principal_axes(points, weights, wall_normal) if orient == "pca" else wall_frame(wall_normal)
-    coords = points @ axes.T
+    cover = points if extent_points is None or len(extent_points) == 0 else np.concatenate([points, extent_points])
+    coords = cover @ axes.T
     grow = coarse.half_diagonal_m + float(margin_m)
     return VoxelGrid.from_extent(axes, coords.min(axis=0) - grow, coords.max(axis=0) + grow, size)

@@ -25,12 +25,17 @@ negative-index test, which lets LLVM use 32-bit-index gathers.
 
 The images are padded exactly as the streak kernel's (one zero bin in front, two behind), so clamping x
 into [0, T + 1] reads zeros for every path outside the window.
+
+On AVX-512 CPUs, for α = 1, :func:`run_paired_kernel` runs the window kernel of :mod:`paired_window`
+instead (4 × 4 voxel groups as vector lanes, a 32-bin window of each transient looked up in registers)
+wherever a group's paths fit its window (:func:`selected_paired_kernel`); this module's kernel serves the rest.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -40,9 +45,25 @@ from numba.core.extending import intrinsic
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
+from nlos_lab.reconstruct import paired_window
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, pad_images, padded_row_stride, voxel_centre
-from nlos_lab.reconstruct.measurements import check_batch, check_factor, check_image, check_jitter, downsample_time
+from nlos_lab.reconstruct.kernel import (
+    FASTMATH,
+    PAD_FRONT,
+    pad_images,
+    padded_row_stride,
+    selected_kernel,
+    voxel_centre,
+)
+from nlos_lab.reconstruct.measurements import (
+    check_batch,
+    check_bin_offsets,
+    check_factor,
+    check_image,
+    check_jitter,
+    downsample_time,
+)
+from nlos_lab.reconstruct.window_kernel import EXTRA, window_images, window_row
 
 BLOCK = 256
 """Measurements per cache block of the kernel."""
@@ -188,26 +209,77 @@ def backproject_paired_tiles(heat, origin, axes, voxel_size, shape, lasers, sens
             heat[flats[q]] = acc[q]
 
 
+class PairedRun(NamedTuple):
+    """What :func:`run_paired_kernel` ran: ``kernel`` "window" or "gather"."""
+
+    kernel: str
+
+
+def selected_paired_kernel(alpha: float, kernel: str | None = None, voxel_size=None,
+                           time_bin_s: float | None = None) -> str:
+    """The paired kernel that runs: the window kernel (:mod:`paired_window`) where the backprojection kernel
+    selected by ``kernel`` or $NLOS_KERNEL (:func:`kernel.selected_kernel`: by default "window" on CPUs with
+    AVX-512F) is "window", α = 1 and (when ``voxel_size`` and ``time_bin_s`` are given) a 4 × 4 voxel group's
+    paths fit its 32-bin window (:func:`paired_window.window_fits`); else the gather kernel of this module."""
+    if selected_kernel(kernel) != "window" or float(alpha) != 1.0:
+        return "gather"
+    if voxel_size is not None and time_bin_s is not None:
+        if not paired_window.window_fits(voxel_size, 1.0 / (C_M_PER_S * time_bin_s)):
+            return "gather"
+    return "window"
+
+
+def paired_rows(images: np.ndarray, alpha: float, voxel_size, time_bin_s: float,
+                kernel: str | None = None) -> np.ndarray:
+    """(M, 1, T) transients → the padded rows that the paired kernel chosen for these settings reads
+    (:func:`selected_paired_kernel`): :func:`window_kernel.window_images` or :func:`kernel.pad_images`."""
+    if selected_paired_kernel(alpha, kernel, voxel_size, time_bin_s) == "window":
+        return window_images(np.asarray(images, dtype=np.float32))
+    return pad_images(images)
+
+
 def run_paired_kernel(heat: np.ndarray, grid: VoxelGrid, lasers, sensors, r1, r4, jitter_s, padded_images,
                       n_bins: int, time_start_s: float, time_bin_s: float, alpha: float,
-                      tile_u: int = PAIRED_TILE_U, tile_v: int = PAIRED_TILE_V, block: int = BLOCK) -> None:
-    """Typed front end of :func:`backproject_paired_tiles`; ``heat`` (float64, flat) is updated in place.
+                      tile_u: int = PAIRED_TILE_U, tile_v: int = PAIRED_TILE_V, block: int | None = None,
+                      kernel: str | None = None) -> PairedRun:
+    """Typed front end of :func:`backproject_paired_tiles` and of the window kernel
+    (:func:`selected_paired_kernel` picks, ``kernel`` as for :func:`kernel.selected_kernel`); ``heat``
+    (float64, flat) is updated in place.
 
-    ``padded_images`` is (M, stride) or (M, 1·stride) float32 from :func:`kernel.pad_images`.
+    ``padded_images`` is (M, stride) or (M, 1·stride) float32 from :func:`kernel.pad_images`, or the rows of
+    :func:`window_kernel.window_images` (what :func:`paired_rows` gives for the kernel that runs).
     """
     lasers = np.asarray(lasers, dtype=np.float64).reshape(-1, 3)
     sensors = np.asarray(sensors, dtype=np.float64).reshape(-1, 3)
+    # no kernel may see an offset that float32 cannot hold exactly (or Inf/NaN): refused here, in Python
+    check_bin_offsets(grid, lasers, r1, jitter_s, sensors, r4, time_start_s, time_bin_s)
     ref = grid.origin + 0.5 * (np.asarray(grid.shape) - 1) @ (grid.voxel_size[:, None] * grid.axes)
     a_bins = ((np.asarray(r1, np.float64) + np.asarray(r4, np.float64)) / (C_M_PER_S * time_bin_s)
               + (np.asarray(jitter_s, np.float64) - time_start_s) / time_bin_s - 0.5 + PAD_FRONT)
     confocal = bool(np.array_equal(lasers, sensors))
+    geometry = (np.ascontiguousarray(grid.origin - ref, dtype=np.float64), np.ascontiguousarray(grid.axes),
+                np.ascontiguousarray(grid.voxel_size), np.asarray(grid.shape, dtype=np.int64),
+                np.ascontiguousarray(lasers - ref, dtype=np.float32),
+                np.ascontiguousarray(sensors - ref, dtype=np.float32), np.ascontiguousarray(a_bins, dtype=np.float32))
+    inv_c_dt = 1.0 / (C_M_PER_S * time_bin_s)
+    if selected_paired_kernel(alpha, kernel, grid.voxel_size, time_bin_s) == "window":
+        rows = (padded_images if np.shape(padded_images)[-1] == window_row(n_bins)
+                else paired_window.window_rows(padded_images, n_bins))
+        paired_window.backproject_paired_windows(
+            heat, *geometry[:4], len(lasers), paired_window.spot_terms(geometry[4]),
+            paired_window.spot_terms(geometry[5]), paired_window.padded_offsets(geometry[6]), rows.reshape(-1),
+            int(rows.shape[1]), int(n_bins), inv_c_dt, confocal, int(paired_window.BLOCK if block is None else block),
+            paired_window.group_half_span(grid.voxel_size, inv_c_dt))
+        return PairedRun("window")
+    if np.shape(padded_images)[-1] == window_row(n_bins):
+        padded_images = pad_images(np.asarray(padded_images).reshape(-1, 1, window_row(n_bins))[
+            :, :, EXTRA + PAD_FRONT:EXTRA + PAD_FRONT + n_bins])
     images = np.ascontiguousarray(padded_images, dtype=np.float32).reshape(-1)
     backproject_paired_tiles(
-        heat, np.ascontiguousarray(grid.origin - ref, dtype=np.float64), np.ascontiguousarray(grid.axes),
-        np.ascontiguousarray(grid.voxel_size), np.asarray(grid.shape, dtype=np.int64),
-        np.ascontiguousarray(lasers - ref, dtype=np.float32), np.ascontiguousarray(sensors - ref, dtype=np.float32),
-        np.ascontiguousarray(a_bins, dtype=np.float32), images, int(padded_row_stride(n_bins)), int(n_bins),
-        1.0 / (C_M_PER_S * time_bin_s), float(alpha), confocal, int(tile_u), int(tile_v), int(block))
+        heat, *geometry, images, int(padded_row_stride(n_bins)), int(n_bins),
+        1.0 / (C_M_PER_S * time_bin_s), float(alpha), confocal, int(tile_u), int(tile_v),
+        int(BLOCK if block is None else block))
+    return PairedRun("gather")
 
 
 class PairedBackprojector:
@@ -286,7 +358,9 @@ class PairedBackprojector:
             idx = positions[start:start + step]
             stack, jitter = self._prepare(idx, images[start:start + step], jitter_s[start:start + step])
             run_paired_kernel(self._heat, self.grid, self.setup.laser_spots[idx], self.setup.wall_pixels[idx],
-                              self.r1[idx], self.r4[idx], jitter, pad_images(stack), self.n_bins, self.time_start_s,
+                              self.r1[idx], self.r4[idx], jitter,
+                              paired_rows(stack, self.alpha, self.grid.voxel_size, self.time_bin_s), self.n_bins,
+                              self.time_start_s,
                               self.time_bin_s, self.alpha)
             self.positions_added.extend(idx)
             self._added.update(idx)

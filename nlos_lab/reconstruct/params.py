@@ -13,6 +13,11 @@ from nlos_lab.errors import InvalidParameterError
 from nlos_lab.reconstruct.filters import FILTERS
 from nlos_lab.reconstruct.measurements import check_factor
 
+#: Reconstruction methods: "bp" backprojection with the filter (the paper's), "phasor" phasor fields
+#: (virtual-wave band-pass, then backprojection of its real and imaginary parts), "fk" f-k migration
+#: (confocal captures on a planar grid).
+METHODS = ("bp", "phasor", "fk")
+
 
 @dataclass(frozen=True)
 class ReconParams:
@@ -36,6 +41,8 @@ class ReconParams:
     coarse_conf_window: int = 20
     coarse_min_heat: float = 0.6        # drop coarse parts whose peak heat is below this × the maximum
     margin_m: float = 0.015             # added around the object's coarse voxels
+    coarse_extent_v: float = 0.1        # the fine grid also covers voxels connected to the object with V >= this
+                                        # (coarse.extent_voxels); 0: only the confident object voxels
     orient: str = "pca"                 # fine grid axes: "pca" (paper) or "wall"
     max_voxels: int = 20_000_000        # refuse larger grids (memory: ~16 bytes per voxel and stage)
     chunk_positions: int = 15           # positions per kernel call (progress granularity; each call
@@ -44,6 +51,10 @@ class ReconParams:
     adaptive_block: int = 8             # refinement block edge, fine voxels
     adaptive_keep: float = 0.5          # a block stays if its V reaches adaptive_keep × conf_v0 (adaptive.py)
     memory_budget_bytes: int | None = None   # refuse reconstructions estimated above it (None: MemAvailable)
+    method: str = "bp"                  # one of METHODS
+    wavelength_m: float | None = None   # phasor: virtual wavelength λ (None: chosen from bin width and voxel,
+                                        # see reconstruct/phasor.py and docs/reconstruction.md)
+    pulse_cycles: float | None = None   # phasor: carrier cycles within the pulse's Gaussian (None: default)
 
     def __post_init__(self):
         for name in ("voxel_size_m", "coarse_voxel_m", "log_sigma_m", "conf_k"):
@@ -61,6 +72,8 @@ class ReconParams:
             raise InvalidParameterError(f"unknown grid orientation {self.orient!r}; choose 'pca' or 'wall'")
         if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
             raise InvalidParameterError(f"margin_m must be >= 0, got {self.margin_m}")
+        if not (math.isfinite(self.coarse_extent_v) and 0 <= self.coarse_extent_v < 1):
+            raise InvalidParameterError(f"coarse_extent_v must be in [0, 1), got {self.coarse_extent_v}")
         if not (math.isfinite(self.coarse_min_heat) and 0 <= self.coarse_min_heat <= 1):
             raise InvalidParameterError(f"coarse_min_heat must be in [0, 1], got {self.coarse_min_heat}")
         if not isinstance(self.adaptive, bool):
@@ -69,6 +82,21 @@ class ReconParams:
             raise InvalidParameterError(f"adaptive_keep must be in [0, 1], got {self.adaptive_keep}")
         if self.memory_budget_bytes is not None:
             check_factor("memory_budget_bytes", self.memory_budget_bytes)
+        if self.method not in METHODS:
+            raise InvalidParameterError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.wavelength_m is not None:
+            value = self.wavelength_m
+            if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
+                                               and value > 0):
+                raise InvalidParameterError(
+                    f"wavelength_m must be a positive length in metres (or None for the default), got {value!r}")
+        if self.pulse_cycles is not None:
+            value = self.pulse_cycles
+            if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
+                                               and 1 <= value <= 100):
+                raise InvalidParameterError(
+                    f"pulse_cycles must be a number of cycles from 1 to 100 (or None for the default), "
+                    f"got {value!r}")
         for name in ("threshold", "coarse_threshold", "conf_v0"):
             value = getattr(self, name)
             if not (math.isfinite(value) and -1 < value < 1):

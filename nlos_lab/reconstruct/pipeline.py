@@ -11,7 +11,7 @@ import numpy as np
 from nlos_lab.errors import MemoryBudgetError, ReconstructionError
 from nlos_lab.reconstruct.adaptive import refine
 from nlos_lab.reconstruct.backprojection import backproject_scan
-from nlos_lab.reconstruct.coarse import check_box_reach, fine_grid, object_voxels, search_grid
+from nlos_lab.reconstruct.coarse import check_box_reach, extent_voxels, fine_grid, object_mask, search_grid
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
 from nlos_lab.reconstruct.kernel import selected_kernel
@@ -20,6 +20,7 @@ from nlos_lab.reconstruct.memory import check_fits, pass_estimate
 from nlos_lab.reconstruct.params import ReconParams
 from nlos_lab.reconstruct.prepared import PreparedScan
 from nlos_lab.reconstruct.surfaces import Surface, extract_surface
+from nlos_lab.saturation import saturation_report
 
 Progress = Callable[[str], None]
 
@@ -68,8 +69,12 @@ def check_scan_data(scan) -> list[int]:
 
 
 def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, time_factor: int, window: int,
-            progress: Progress | None, label: str, chunk: int | None = -1, kept_voxels: int = 0) -> Volume:
+            progress: Progress | None, label: str, chunk: int | None = -1, kept_voxels: int = 0,
+            method: str = "bp") -> Volume:
+    """One pass over ``grid`` by ``method`` (the coarse pass is always "bp"; see docs/reconstruction.md)."""
     chunk = params.chunk_positions if chunk == -1 else chunk
+    if method == "phasor":
+        kept_voxels += grid.n_voxels        # the imaginary part's accumulator and the magnitude
     if grid.n_voxels > params.max_voxels:
         raise MemoryBudgetError(
             f"the {label} grid {grid.shape} has {grid.n_voxels:,} voxels, more than the limit of "
@@ -82,16 +87,43 @@ def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, ti
             progress(f"{label}: backprojected {done}/{total} laser positions")
 
     t0 = time.perf_counter()
-    if getattr(scan, "is_paired", False):
+    if method == "fk":
+        heat, updates = _fk_heat(scan, grid, params), 0
+    elif method == "phasor":
+        from nlos_lab.reconstruct.phasor import phasor_backprojector
+
+        pb = phasor_backprojector(scan, grid, params, pixel_factor=pixel_factor, time_factor=time_factor)
+        paired = getattr(scan, "is_paired", False)
+        pb.add_scan(scan, chunk=params.chunk_positions if paired else chunk, progress=report)
+        heat, updates = pb.heatmap, pb.updates
+    elif getattr(scan, "is_paired", False):
         bp = backproject_scan(scan, grid, pixel_factor=pixel_factor, time_factor=time_factor, alpha=params.alpha,
                               chunk=params.chunk_positions, progress=report)
         heat, updates = bp.heatmap, bp.updates
     else:
         heat, updates = _stream_positions(scan, grid, params, pixel_factor, time_factor, chunk, report)
     t_bp = time.perf_counter() - t0
-    filt = apply_filter(heat, params.filter, voxel_size=grid.voxel_size, log_sigma_m=params.log_sigma_m)
+    if method == "bp":
+        filt = apply_filter(heat, params.filter, voxel_size=grid.voxel_size, log_sigma_m=params.log_sigma_m)
+    else:
+        filt = heat     # phasor |V| and f-k's magnitude are band-passed already: the volume is the filtered stage
     conf = confidence(filt, k=params.conf_k, v0=params.conf_v0, window=window)
     return Volume(grid=grid, heatmap=heat, filtered=filt, confidence=conf, updates=updates, backprojection_s=t_bp)
+
+
+def _fk_heat(scan, grid: VoxelGrid, params: ReconParams) -> np.ndarray:
+    """f-k migration's volume on ``grid`` (float64, non-negative), from nlos_lab.reconstruct.fk."""
+    try:
+        from nlos_lab.reconstruct.fk import fk_volume
+    except ModuleNotFoundError as err:
+        if err.name != "nlos_lab.reconstruct.fk":
+            raise
+        raise ReconstructionError("f-k migration is not available in this installation "
+                                  "(nlos_lab.reconstruct.fk is missing); use --method bp or phasor") from None
+    vol = np.asarray(fk_volume(scan, grid, params, progress=None), dtype=np.float64)
+    if vol.shape != tuple(grid.shape):
+        raise ReconstructionError(f"f-k migration returned a volume of shape {vol.shape}, expected {grid.shape}")
+    return vol
 
 
 def check_memory(scan, grid: VoxelGrid, params: ReconParams, label: str, *, pixel_factor: int, time_factor: int,
@@ -149,6 +181,11 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     t_start = time.perf_counter()
     setup = scan.setup
     positions = check_scan_data(scan)
+    saturation = saturation_report(scan, positions)     # refuses mostly saturated data before any work
+    pulse = None
+    if params.method == "phasor":       # a wavelength the bins cannot carry is refused before any work
+        from nlos_lab.reconstruct.phasor import phasor_pulse
+        pulse = phasor_pulse(params, setup.time_bin_s, params.time_factor)
     timings: dict = {}
     coarse_vol = None
     coarse_info: dict = {}
@@ -171,26 +208,30 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         coarse_vol = _volume(scan, search, params, pixel_factor=params.coarse_pixel_factor,
                              time_factor=params.coarse_time_factor, window=params.coarse_conf_window,
                              progress=progress, label="coarse pass", chunk=None)
-        pts, weights = object_voxels(coarse_vol.confidence, search, params.coarse_threshold,
-                                     heat=coarse_vol.heatmap, min_heat=params.coarse_min_heat)
+        core = object_mask(coarse_vol.confidence, params.coarse_threshold, heat=coarse_vol.heatmap,
+                           min_heat=params.coarse_min_heat)
+        idx = np.argwhere(core)
+        pts, weights = search.voxel_to_world(idx).reshape(-1, 3), coarse_vol.confidence[tuple(idx.T)]
+        extent = extent_voxels(core, coarse_vol.filtered, search, params.coarse_extent_v, heat=coarse_vol.heatmap,
+                               min_heat=params.coarse_min_heat)
         grid = fine_grid(pts, weights, search, setup.wall_normal, params.voxel_size_m, params.margin_m,
-                         params.orient)
+                         params.orient, extent_points=extent)
         timings["coarse_s"] = time.perf_counter() - t0
         timings["coarse_backprojection_s"] = coarse_vol.backprojection_s
         timings["coarse_updates"] = coarse_vol.updates
-        coarse_info = {"grid": search.to_dict(), "object_voxels": len(pts)}
+        coarse_info = {"grid": search.to_dict(), "object_voxels": len(pts), "extent_voxels": len(extent)}
         coarsest_level_m = float(np.max(search.voxel_size))
     if progress is not None:
         progress(f"fine pass: {grid.shape} voxels of {params.voxel_size_m * 1e3:.2f} mm, "
                  f"{len(positions)} positions")
-    if params.adaptive and not getattr(scan, "is_paired", False):
+    if params.adaptive and params.method == "bp" and not getattr(scan, "is_paired", False):
         vol = _adaptive_volume(scan, grid, params, positions, coarsest_level_m, progress,
                                kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels)
         timings["adaptive_levels"] = [level.to_dict() for level in vol.levels]
     else:
         vol = _volume(scan, grid, params, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
                       window=params.conf_window, progress=progress, label="fine pass",
-                      kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels)
+                      kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels, method=params.method)
     t0 = time.perf_counter()
     wall_point = setup.laser_spots.mean(axis=0)
     surface = extract_surface(vol.confidence, vol.filtered, grid, wall_point, setup.wall_normal, params.threshold,
@@ -207,6 +248,15 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     parameters["positions_used"] = len(positions)
     parameters["pixels_used"] = int(np.count_nonzero(scan.usable_pixels()))
     parameters["kernel"] = "paired" if getattr(scan, "is_paired", False) else selected_kernel()
+    parameters["saturation"] = saturation
+    if params.method == "fk":
+        parameters["kernel"] = "fk"
+    if pulse is not None:           # the pulse actually used (phasor_backprojector's), defaults filled in
+        pulse = phasor_pulse(params, setup.time_bin_s, params.time_factor, voxel_size_m=float(np.max(grid.voxel_size)))
+        parameters["wavelength_m"] = pulse.wavelength_m
+        parameters["pulse_cycles"] = pulse.cycles
+    parameters["adaptive_used"] = bool(params.adaptive and params.method == "bp"
+                                       and not getattr(scan, "is_paired", False))
     return Reconstruction(grid=grid, heatmap=vol.heatmap, filtered=vol.filtered, confidence=vol.confidence,
                           surface=surface, parameters=parameters, timings=timings, source_scan=source_scan,
                           coarse=coarse_vol)
