@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from nlos_lab.cli_checks import seed_arg
 from nlos_lab.errors import NlosLabError
 
 PROG = "nlos-lab"
@@ -33,8 +34,10 @@ def _add_simulate(sub) -> None:
                                    "world frame (wall z = 0, hidden side z > 0)")
     p.add_argument("--out", type=Path, help="scan file to write (HDF5); refuses to overwrite")
     p.add_argument("--positions", type=int, default=60,
-                   help="number of laser positions on the wall (default 60, as in the paper)")
-    p.add_argument("--seed", type=int, default=0, help="random seed for noise, jitter and power drift (default 0)")
+                   help="number of laser positions on the wall (default 60, as in the paper); refused up front "
+                        "when their images would not fit in the available memory")
+    p.add_argument("--seed", type=seed_arg, default=0,
+                   help="random seed for noise, jitter and power drift, an integer 0 ... 2**63-1 (default 0)")
     p.add_argument("--jitter-rms", type=float, default=2.0, metavar="PS",
                    help="rms timing jitter per acquisition, in picoseconds (default 2)")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
@@ -56,6 +59,7 @@ def _run_simulate(args) -> int:
         raise NlosLabError("simulate needs --scene NAME and --out FILE (or --list)")
     if args.positions < 1:
         raise NlosLabError(f"--positions must be at least 1, got {args.positions}")
+    _check_simulation_fits(args.positions)
     if args.out.exists():
         raise NlosLabError(f"{args.out} already exists; refusing to overwrite a scan (remove it or pick --out)")
     if not args.out.parent.exists():
@@ -74,6 +78,26 @@ def _run_simulate(args) -> int:
           f"max {int(scan.images.max())} counts, window {s.time_start_s * 1e9:.3f}-"
           f"{s.window.time_end_s * 1e9:.3f} ns)")
     return 0
+
+
+SIMULATE_OVERHEAD_BYTES = 300 << 20
+"""Beyond the images: the scene, one render batch of float64 expected images, numba and numpy themselves."""
+
+
+def _check_simulation_fits(n_positions: int) -> None:
+    """Refuse, before rendering anything, a simulation whose 16-bit images alone exceed the available memory."""
+    from nlos_lab.geometry import default_setup
+    from nlos_lab.reconstruct.memory import available_bytes, gb
+
+    s = default_setup(n_positions=1)
+    per_position = 2 * s.n_pixels * s.n_bins
+    need = n_positions * per_position + SIMULATE_OVERHEAD_BYTES
+    have = available_bytes()
+    if have is not None and need > have:
+        fit = max(0, (have - SIMULATE_OVERHEAD_BYTES) // per_position)
+        raise NlosLabError(f"--positions {n_positions} needs about {gb(need)} of memory ({n_positions} images of "
+                           f"{s.n_pixels} pixels x {s.n_bins} bins of 16-bit counts), more than the {gb(have)} "
+                           f"available; at most {fit} positions fit here")
 
 
 # --- gui (Qt is loaded only when the command runs) -------------------------------------------------------
@@ -118,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
     cli_demo.register(sub)
     cli_devices.register(sub)
     cli_convert.register(sub)
+    from nlos_lab import cli_plot
+
+    cli_plot.register(sub)
+    from nlos_lab import cli_sweep
+
+    cli_sweep.register(sub)
     return parser
 
 

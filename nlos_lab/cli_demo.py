@@ -2,17 +2,19 @@
 
 Starts the simulated devices, runs a protocol through the real drivers, reconstructs live (position by
 position, on the coarse search grid) and then with a final fine pass, and writes the scan file, the
-reconstruction file, a PLY point cloud and a PNG of the depth map.
+reconstruction file, a PLY point cloud and the reconstruction's figure (depth map and projections, PNG).
 """
 
 from __future__ import annotations
 
+import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from nlos_lab.cli_checks import seed_arg
 from nlos_lab.errors import NlosLabError
 
 
@@ -31,13 +33,15 @@ def register(sub) -> None:
                    help="hidden scene of the simulated rig (default letters-iti: I, T, I at 22, 24, 26 cm, the paper's "
                         "depth test; mannequin, patch, plane or an .obj/.ply path)")
     p.add_argument("--preset", default="balanced", help="final reconstruction preset: fast, balanced or fine")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig's noise (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0,
+                   help="seed of the simulated rig's noise, an integer 0 ... 2**63-1 (default 0)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from nlos_lab.cli_scan import file_state, stop_on_signals
+    from nlos_lab.figures import write_figure
     from nlos_lab.live import LiveReconstruction
-    from nlos_lab.png import depth_picture, write_png
     from nlos_lab.progress import ProgressBar
     from nlos_lab.protocols import load_protocol
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
@@ -65,22 +69,45 @@ def run(args) -> int:
     bar = ProgressBar("scan + live reconstruction", protocol.n_positions, unit="positions")
     state: dict = {"live": None, "done": 0}
 
-    with open_sim_bench(scene, seed=args.seed) as bench:
-        runner = ScanRunner(protocol, bench, scan_path)
+    current = []
 
-        def on_event(ev):
-            if ev.kind == "started":
-                state["live"] = LiveReconstruction(runner.setup, usable_pixels=bench.calibration_spot.pixel_mask(
-                    runner.setup.n_pixels), params=params)
-            elif ev.kind == "accepted":
-                state["live"].submit(ev.position, runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
-                state["done"] += 1
-                bar(state["done"], protocol.n_positions)
-            elif ev.kind in ("rejected", "fault", "paused", "failed"):
-                print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
+    def request_stop() -> bool:
+        for r in current:
+            r.abort()
+        return True
 
-        runner.on_event = on_event
-        outcome = runner.run()
+    try:
+        with stop_on_signals(request_stop) as signals, \
+                open_sim_bench(scene, seed=args.seed) as bench:
+            runner = ScanRunner(protocol, bench, scan_path)
+            current.append(runner)
+            if signals:          # a stop asked for while the bench was opening
+                runner.abort()
+
+            def on_event(ev):
+                if ev.kind == "started":
+                    state["live"] = LiveReconstruction(runner.setup, usable_pixels=bench.calibration_spot.pixel_mask(
+                        runner.setup.n_pixels), params=params)
+                elif ev.kind == "accepted":
+                    state["live"].submit(ev.position, runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
+                    state["done"] += 1
+                    bar(state["done"], protocol.n_positions)
+                elif ev.kind in ("rejected", "fault", "paused", "failed"):
+                    print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
+
+            runner.on_event = on_event
+            outcome = runner.run()
+    except KeyboardInterrupt:
+        signals = ["interrupt"]
+    if signals:
+        if state["live"] is not None:
+            state["live"].close()
+        # the bench records its scene, seed and rig in the file, so the scan command finishes it as it began
+        print(f"\ndemo interrupted: {file_state(scan_path, protocol.n_positions)}"
+              + (f"; finish the scan with: nlos-lab scan --resume {shlex.quote(str(scan_path))} --sim, then "
+                 f"nlos-lab reconstruct {shlex.quote(str(scan_path))} --out {shlex.quote(str(recon_path))}"
+                 if scan_path.exists() else ""), file=sys.stderr)
+        return 130
     live = state["live"].close() if state["live"] is not None else None
     if outcome.state != "done":
         raise NlosLabError(f"the demo scan ended {outcome.state}: {outcome.reason}")
@@ -95,16 +122,15 @@ def run(args) -> int:
     write_reconstruction(recon_path, recon)
     write_ply(ply_path, recon.surface.points, recon.surface.confidence)
     depth = recon.depth_map
-    # the surface as seen from the wall (x right, y up), coloured by depth: nearest the wall darkest
-    picture, _, _ = depth_picture(recon.points, pixel_m=float(min(recon.grid.voxel_size)))
-    write_png(png_path, picture, scale=max(1, 320 // max(picture.shape[:2])))
+    # the figure of nlos-lab plot: depth map seen from the wall and confidence projections, world-frame mm
+    write_figure(recon, png_path, overwrite=True, recon_name=recon_path.name)
     finite = depth[np.isfinite(depth)]
     print(f"scan: {scan_path} ({outcome.acquired} positions, {t_scan:.1f} s)")
     print(f"reconstruction: {recon_path} (grid {recon.grid.shape}, {recon.timings['total_s']:.1f} s)")
     print(f"points: {ply_path} ({len(recon.points)} surface points)")
     if finite.size:
-        print(f"depth map: {png_path} (seen from the wall, x right, y up; colour from dark blue at "
+        print(f"figure: {png_path} (depth map seen from the wall, x right, y up, from dark blue at "
               f"{finite.min() * 100:.1f} cm to yellow at {finite.max() * 100:.1f} cm from the wall)")
     else:
-        print(f"depth map: {png_path} (no surface above the confidence threshold)")
+        print(f"figure: {png_path} (no surface above the confidence threshold)")
     return 0
