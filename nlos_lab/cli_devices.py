@@ -18,8 +18,9 @@ def register(sub) -> None:
                                         "about themselves, and disconnect. Nothing moves.")
     probe.add_argument("--galvo", metavar="PORT_OR_URL",
                        help="GD-2 serial port or pyserial URL (/dev/ttyUSB0, /dev/pts/N, socket://127.0.0.1:PORT)")
-    probe.add_argument("--camera", metavar="VID:PID[:SERIAL]",
-                       help="SC-1 USB vendor and product id in hex, optionally its serial number (1209:5c01)")
+    probe.add_argument("--camera", metavar="VID:PID[:SERIAL] | remoteex://HOST[:PORT]",
+                       help="SC-1 USB vendor and product id in hex, optionally its serial number (1209:5c01), or "
+                            "a Hamamatsu streak system's HPD-TA RemoteEx server (remoteex://camera-pc[:1001])")
     probe.add_argument("--camera-sim", metavar="HOST:PORT", default=None,
                        help="reach the simulated SC-1 of `nlos-lab sim-devices` (default: $NLOS_SC1_SIM; "
                             "unset: real USB)")

@@ -1,5 +1,6 @@
 """One contract for every StreakCamera implementation: the SC-1 driver on the simulated camera through
-the in-process pyusb backend and through the TCP bridge that ``nlos-lab sim-devices`` serves.
+the in-process pyusb backend and through the TCP bridge that ``nlos-lab sim-devices`` serves, and the
+RemoteEx driver (Hamamatsu streak systems run by HPD-TA) on the simulated RemoteEx server.
 
 Hardware: with ``--hardware`` and ``NLOS_SC1_DEVICE=VID:PID[:SERIAL]`` the same contract runs against a
 real camera (the checks that need the simulator's knobs are skipped there).
@@ -11,6 +12,7 @@ import threading
 import numpy as np
 import pytest
 
+from drivers.remoteex import RemoteExCamera
 from drivers.sc1 import SC1Camera
 from nlos_lab.devices import (
     AcquisitionAbortedError,
@@ -21,6 +23,7 @@ from nlos_lab.devices import (
     TriggerMode,
 )
 from nlos_lab.errors import DeviceNotFoundError, DeviceStateError, InvalidParameterError
+from sim_devices.remoteex import SimRemoteEx
 from sim_devices.sc1 import READOUT_S, FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
 from sim_devices.usb_backend import SimUSBBackend
 from sim_devices.usb_bridge import DeviceServer, backend_for
@@ -32,8 +35,9 @@ SERIAL = "SC1-CONTRACT"
 class Bench:
     """A camera under test and, for simulated ones, its firmware (None on hardware)."""
 
-    def __init__(self, camera: StreakCamera, firmware: SC1Firmware | None, make_camera):
-        self.camera, self.firmware, self.make_camera = camera, firmware, make_camera
+    def __init__(self, camera: StreakCamera, firmware: SC1Firmware | SimRemoteEx | None, make_camera,
+                 model: str = "SC-1"):
+        self.camera, self.firmware, self.make_camera, self.model = camera, firmware, make_camera, model
 
     def need_sim(self):
         if self.firmware is None:
@@ -45,11 +49,21 @@ def _hardware_address():
     return os.environ.get("NLOS_SC1_DEVICE")
 
 
-@pytest.fixture(params=["usb-backend", "socket-bridge",
+@pytest.fixture(params=["usb-backend", "socket-bridge", "remoteex",
                         pytest.param("hardware", marks=pytest.mark.hardware)])
 def bench(request):
     servers = []
-    if request.param == "hardware":
+    backend = None
+    model = "SC-1"
+    if request.param == "remoteex":
+        fw = SimRemoteEx(serial=SERIAL, width=W, height=H).start()
+        servers.append(fw)
+        model = "Hamamatsu C5680 (HPD-TA RemoteEx)"
+
+        def make(**kw):
+            return RemoteExCamera("127.0.0.1", fw.port, serial=kw.pop("serial", SERIAL), reply_timeout_s=2.0,
+                                  **kw)
+    elif request.param == "hardware":
         if not _hardware_address():
             pytest.skip("set NLOS_SC1_DEVICE=VID:PID[:SERIAL] to test a real SC-1")
         fw = None
@@ -72,9 +86,9 @@ def bench(request):
     camera.open()
     if fw is not None:
         fw.requests.clear()
-    yield Bench(camera, fw, make)
+    yield Bench(camera, fw, make, model)
     camera.close()
-    if fw is not None:
+    if backend is not None:
         backend.close()
     for server in servers:
         server.stop()
@@ -83,7 +97,7 @@ def bench(request):
 def test_open_gives_identity_shape_and_settings(bench):
     cam = bench.camera
     assert cam.is_open and cam.state == "idle"
-    assert cam.identity.model == "SC-1" and cam.identity.serial
+    assert cam.identity.model == bench.model and cam.identity.serial
     assert cam.n_pixels >= 1 and cam.n_bins >= 1
     assert isinstance(cam.settings, CameraSettings)
     if bench.firmware is not None:

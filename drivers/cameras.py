@@ -1,0 +1,18 @@
+"""One place that turns a camera address into its driver: ``VID:PID[:SERIAL]`` (the SC-1 on USB) or
+``remoteex://HOST[:PORT]`` (a Hamamatsu streak system run by HPD-TA, over its RemoteEx TCP server)."""
+
+from __future__ import annotations
+
+from drivers.remoteex import RemoteExCamera, is_remoteex_address
+from drivers.sc1 import SC1Camera
+from nlos_lab.devices import StreakCamera
+
+ADDRESS_FORMS = "VID:PID[:SERIAL] (SC-1 on USB) or remoteex://HOST[:PORT] (HPD-TA RemoteEx)"
+
+
+def camera_from_address(address: str, *, backend=None, **kwargs) -> StreakCamera:
+    """The driver for ``address`` (not yet opened). ``backend`` is the pyusb backend of an SC-1 (ignored for
+    RemoteEx); other keyword arguments go to the driver's constructor."""
+    if is_remoteex_address(address):
+        return RemoteExCamera.from_address(address, **kwargs)
+    return SC1Camera.from_address(address, backend=backend, **kwargs)

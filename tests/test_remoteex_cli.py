@@ -1,0 +1,78 @@
+"""The command line reaches a Hamamatsu streak system by ``remoteex://HOST[:PORT]``: ``nlos-lab sim-devices``
+serves a simulated one beside the SC-1 (same rig), ``nlos-lab devices probe --camera remoteex://...``
+describes it, and ``nlos-lab scan --camera remoteex://...`` records a scan with the camera's non-linear
+time axis, all from other processes."""
+
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from nlos_lab.scanfile import read_scan
+
+PROTOCOL = """
+name = "remoteex-cli"
+[scan]
+pattern = "lines"
+positions = 4
+lines = 2
+[simulation]
+scene = "patch"
+"""
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "nlos_lab.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture()
+def sim_devices(tmp_path):
+    bench = tmp_path / "bench.toml"
+    log = (tmp_path / "sim.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", "--scene", "patch", "--pixels", "48",
+                             "--bins", "256", "--write-bench", str(bench), "--duration-s", "120",
+                             "--link-dir", str(tmp_path)], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        text = ""
+        while "running" not in text and time.monotonic() < deadline:
+            time.sleep(0.1)
+            text = (tmp_path / "sim.log").read_text()
+            assert proc.poll() is None, text
+        pty = re.search(r"pty (\S+)", text).group(1)
+        remoteex = re.search(r"RemoteEx, same rig\): (remoteex://\S+)", text).group(1)
+        yield pty, remoteex, bench
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        log.close()
+
+
+def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):
+    pty, remoteex, bench = sim_devices
+    res = _cli("devices", "probe", "--camera", remoteex)
+    assert res.returncode == 0, res.stderr
+    assert "HPD-TA RemoteEx" in res.stdout and "48 pixels x 256 time rows" in res.stdout
+    assert "MCP gain 0 ... 63" in res.stdout and "off linear" in res.stdout
+
+    (tmp_path / "p.toml").write_text(PROTOCOL)
+    out = tmp_path / "remoteex.h5"
+    res = _cli("scan", "--protocol", tmp_path / "p.toml", "--galvo", pty, "--camera", remoteex, "--bench", bench,
+               "--out", out)
+    assert res.returncode == 0, res.stderr
+    scan = read_scan(out)
+    assert scan.acquired.all() and scan.images.max() > 100
+    assert scan.time_axis_s is not None
+    assert np.max(np.abs(scan.time_axis_s - scan.setup.window.bin_centres_s())) > 10e-12   # the camera's own axis
+
+
+def test_a_bad_remoteex_address_is_one_line(tmp_path):
+    res = _cli("devices", "probe", "--camera", "remoteex://camera-pc:70000")
+    assert res.returncode == 2 and res.stderr.count("\n") == 1
+    assert "remoteex://HOST[:PORT]" in res.stderr and "70000" in res.stderr
+    res = _cli("devices", "probe", "--camera", "remoteex://127.0.0.1:9")
+    assert res.returncode == 2 and "no RemoteEx server answers at 127.0.0.1:9" in res.stderr

@@ -1,0 +1,33 @@
+"""The GUI's real-device panel takes ``remoteex://HOST:PORT`` beside ``VID:PID``: typed into the panel, it
+connects the GD-2 (simulated, on a pty) and a Hamamatsu streak system (simulated RemoteEx server) and shows
+the camera's identity and readout."""
+
+from sim_devices.gd2 import SimGD2
+from sim_devices.remoteex import SimRemoteEx
+from sim_devices.serve import start_galvo_servers
+
+
+def test_real_device_panel_connects_a_remoteex_camera(qtbot, window):
+    pty, _tcp, stop_galvo = start_galvo_servers(SimGD2())
+    sim = SimRemoteEx(width=32, height=64).start()
+    try:
+        panel = window.devices
+        panel.real_radio.setChecked(True)
+        panel.galvo_port.setText(pty)
+        panel.camera_addr.setText(sim.address)
+        errors = []
+        window.session.error.connect(errors.append)
+        with qtbot.waitSignal(window.session.connected, timeout=20000, raising=False) as blocker:
+            panel.connect_btn.click()
+        assert blocker.signal_triggered, errors
+        info = blocker.args[0]
+        assert "HPD-TA RemoteEx" in info.camera_identity and info.camera_address == sim.address
+        assert (info.n_pixels, info.n_bins) == (32, 64)
+        assert "AcqAcqMonitor(EndAcq)" in sim.requests
+        qtbot.waitUntil(lambda: not window.session.device_busy, timeout=20000)
+        with qtbot.waitSignal(window.session.disconnected, timeout=20000):
+            assert window.session.disconnect_bench()
+        assert sim.parameters()["mcp_gain"] == 0.0           # closing leaves the tube's gain at 0
+    finally:
+        sim.stop()
+        stop_galvo()
