@@ -10,19 +10,28 @@ it measures the reconstruction time (median of ``--repeats`` runs) and the accur
 * Chamfer distance between the surface points and the true surface samples;
 * outlier fraction: surface points more than 1 cm from the true surface.
 
+Every reconstruction runs through the batch path of ``nlos-lab sweep`` (``nlos_lab.sweep``: the task list,
+each task the ``nlos-lab reconstruct`` command with that setting, the summary rows), so the published table
+comes from the same code as a user's sweep: one after another in this process by default (undisturbed
+times), or on a Dask cluster with ``--scheduler ADDRESS`` / ``--local-cluster``. ``--methods bp,phasor``
+adds the methods as an axis (rows of other methods name it after the setting).
+
 Writes the table to docs/benchmarks.md (section "Speed–accuracy trade-off (bench/tradeoff.py)") and a
 plot to docs/tradeoff.png. The scans are simulated once at the paper's size (60 positions × 672 pixels
-× 512 bins, noise, jitter and power drift); fewer positions are taken as evenly spread subsets.
+× 512 bins, noise, jitter and power drift) and written to scan files; fewer positions are taken as evenly
+spread subsets. ``--smoke`` runs the same grid on tiny scans and prints the table without writing docs.
 
-    python bench/tradeoff.py [--repeats 3] [--fine-repeats 1]
+    python bench/tradeoff.py [--repeats 3] [--fine-repeats 1] [--methods bp] [--scheduler ADDR | --local-cluster]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,11 +42,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import ROOT, machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import default_setup  # noqa: E402
-from nlos_lab.reconstruct import preset, reconstruct  # noqa: E402
-from nlos_lab.reconstruct.accuracy import chamfer_distance, dominant_depth, on_footprint, outlier_fraction  # noqa: E402
+from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint  # noqa: E402
+from nlos_lab.reconstruct.recfile import read_reconstruction  # noqa: E402
 from nlos_lab.scan import Scan  # noqa: E402
+from nlos_lab.scanfile import write_scan  # noqa: E402
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene  # noqa: E402
 from nlos_lab.simulate import simulate_scan  # noqa: E402
+from nlos_lab.sweep import make_tasks, run_sequential  # noqa: E402
 
 SECTION = "Speed–accuracy trade-off (bench/tradeoff.py)"
 PNG = ROOT / "docs" / "tradeoff.png"
@@ -58,28 +69,26 @@ def planar_targets(scene) -> list[tuple[np.ndarray, float]]:
     return []
 
 
-def accuracy(recon, scene) -> dict:
-    pts = recon.points
+def depth_error_mm(points: np.ndarray, scene) -> float | None:
+    """The largest |dominant depth − true depth| over the scene's planar targets, mm (None: it has none)."""
     errors = []
     for footprint, depth in planar_targets(scene):
-        on = on_footprint(pts, footprint)
-        errors.append(abs(dominant_depth(pts[on, 2]) - depth) if on.sum() >= 3 else float("nan"))
-    return {"depth_mm": max(errors) * 1e3 if errors else None, "chamfer_mm": chamfer_distance(pts, scene.points) * 1e3,
-            "outliers": outlier_fraction(pts, scene.points), "points": len(pts)}
+        on = on_footprint(points, footprint)
+        errors.append(abs(dominant_depth(points[on, 2]) - depth) if on.sum() >= 3 else float("nan"))
+    return max(errors) * 1e3 if errors else None
 
 
-def measure(scan, scene, params, repeats: int, box=None) -> dict:
-    times, bp_times = [], []
-    recon = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        recon = reconstruct(scan, params, box=box)
-        times.append(time.perf_counter() - t0)
-        bp_times.append(recon.timings["backprojection_s"])
-    out = accuracy(recon, scene)
-    out.update(total_s=statistics.median(times), bp_s=statistics.median(bp_times), runs=repeats,
-               updates=recon.timings["updates"], grid=recon.grid.shape, recon=recon)
-    return out
+def summarise(runs: list[dict], scene) -> dict:
+    """One table entry from the sweep rows of the same task in each round: median times, the accuracy of
+    the first run's file (every run gives the same reconstruction)."""
+    first = runs[0]
+    points = read_reconstruction(first["out"]).points
+    return {"total_s": statistics.median(r["total_s"] for r in runs),
+            "bp_s": statistics.median(r["backprojection_s"] for r in runs), "runs": len(runs),
+            "updates": first["updates"], "grid": first["grid"].split("x"), "depth_mm": depth_error_mm(points, scene),
+            "chamfer_mm": None if first["chamfer_m"] is None else first["chamfer_m"] * 1e3,
+            "outliers": first["outlier_fraction"] if first["outlier_fraction"] is not None else float("nan"),
+            "points": first["points"], "out": first["out"]}
 
 
 def fmt(v, spec=".2f") -> str:
@@ -167,6 +176,7 @@ def plot(series: dict, path: Path) -> None:
     del app
 
 
+METHOD_SEP = ", method "          # "fast, method phasor": a row of a method other than bp
 SERIES = (("voxel size", "voxel size (5 → 1.7 mm)"), ("downsampling", "downsampling (pixels = time)"),
           ("positions", "laser positions"))
 
@@ -179,13 +189,15 @@ def series_from_rows(rows) -> dict:
         series[label] = []
     for r in rows:
         kind, scene_name, setting = str(r[0]), str(r[1]), str(r[2])
+        setting, _, method = setting.partition(METHOD_SEP)
+        tag = f" ({method})" if method else ""
         point = (float(r[t_col]), float(r[c_col]) if r[c_col] != "—" else float("nan"))
         if kind == "preset" and scene_name == "letters-iti":
-            series["presets, end to end"].append((*point, setting))
+            series.setdefault("presets, end to end" + tag, []).append((*point, setting))
         for prefix, label in SERIES:
             if kind == "sweep" and setting.startswith(prefix):
-                series[label].append((*point, setting[len(prefix):].strip()))
-    return series
+                series.setdefault(label + tag, []).append((*point, setting[len(prefix):].strip()))
+    return {k: v for k, v in series.items() if v}
 
 
 def rows_from_markdown() -> list[list[str]]:
@@ -205,6 +217,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs per setting (the median time is reported)")
     ap.add_argument("--fine-repeats", type=int, default=1,
                     help="runs for settings whose first run takes over 8 s (default 1, to bound the total)")
+    ap.add_argument("--methods", default="bp", help="reconstruction methods to run every setting with, "
+                                                    "comma-separated (as nlos-lab sweep --method; default bp)")
+    ap.add_argument("--scheduler", default=None, help="run the grid on this Dask scheduler (default: in this process)")
+    ap.add_argument("--local-cluster", action="store_true", help="run the grid on nlos-lab sweep's local cluster")
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny scans (8 positions × 96 pixels), one run each; print the table, write nothing")
     ap.add_argument("--plot-only", action="store_true",
                     help="redraw docs/tradeoff.png from the table already in docs/benchmarks.md, measure nothing")
     args = ap.parse_args(argv)
@@ -212,53 +230,53 @@ def main(argv=None) -> int:
         plot(series_from_rows(rows_from_markdown()), PNG)
         print(f"redrew {PNG} from docs/benchmarks.md")
         return 0
+    if args.smoke:
+        args.repeats = args.fine_repeats = 1
+    n_pos, n_pix = (8, 96) if args.smoke else (60, 672)
     t_start = time.perf_counter()
-    scenes = {name: make_scene(name) for name in ("patch", "letters-iti", "mannequin")}
-    scans = {}
-    for name, scene in scenes.items():
-        t0 = time.perf_counter()
-        scans[name] = simulate_scan(scene, setup=default_setup(n_positions=60, n_pixels=672), seed=7)
-        print(f"simulated {name} (60 × 672 × 512) in {time.perf_counter() - t0:.1f} s", flush=True)
-    reconstruct(scans["patch"], preset("fast"))          # compile / load the numba kernels
+    work = Path(tempfile.mkdtemp(prefix="nlos-tradeoff-"))
+    log = open(work / "progress.log", "w")  # the sweep's progress lines
+    client = cluster = None
+    if args.scheduler or args.local_cluster:
+        from nlos_lab.cli_sweep import open_client, run_on_client
 
-    def run(scan, scene, params, box=None):
-        first = measure(scan, scene, params, 1, box)
-        n = args.fine_repeats if first["total_s"] > 8.0 else args.repeats
-        return first if n <= 1 else measure(scan, scene, params, n, box)
+        client, cluster, where = open_client(args.scheduler, 64)
+        print(f"running on {where}", flush=True)
 
-    rows = []
-    letters_box = None
-    for scene_name, scan in scans.items():
-        for name in ("fast", "balanced", "fine"):
-            m = run(scan, scenes[scene_name], preset(name))
-            rows.append(row("preset", scene_name, name, m))
-            print(" | ".join(map(str, rows[-1])), flush=True)
-            if scene_name == "letters-iti" and name == "balanced":
-                corners = m["recon"].grid.corners()
-                letters_box = [v for k in range(3) for v in (corners[:, k].min(), corners[:, k].max())]
-    letters, scene = scans["letters-iti"], scenes["letters-iti"]
-    base = preset("balanced")
-    sweeps = [(f"voxel size {v * 1e3:g} mm", letters, base.with_(voxel_size_m=v))
-              for v in (0.005, 0.004, 0.003, 0.002, 0.0017)]
-    sweeps += [(f"downsampling /{n}", letters, base.with_(pixel_factor=n, time_factor=n)) for n in (1, 2, 4, 8)]
-    sweeps += [(f"positions {n}", subset_positions(letters, n), base) for n in (60, 30, 15, 8)]
-    for setting, scan, params in sweeps:
-        m = run(scan, scene, params, letters_box)
-        rows.append(row("sweep", "letters-iti", setting, m))
-        print(" | ".join(map(str, rows[-1])), flush=True)
-    plot(series_from_rows(rows), PNG)
+        def execute(tasks):
+            return run_on_client(client, tasks, stream=log)
+    else:
+        def execute(tasks):
+            return run_sequential(tasks, stream=log)
+    try:
+        rows = measure_grid(args, work, execute, n_pos, n_pix)
+    finally:
+        log.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+        shutil.rmtree(work, ignore_errors=True)
     total = time.perf_counter() - t_start
+    if args.smoke:
+        print(markdown_table(HEADER, rows))
+        return 0
+    plot(series_from_rows(rows), PNG)
+    methods = "" if args.methods == "bp" else f" --methods {args.methods}"
     body = "\n".join([
         f"Machine: {machine_line()}. Written by `python bench/tradeoff.py --repeats {args.repeats} "
-        f"--fine-repeats {args.fine_repeats}` in {total:.0f} s (including simulating the three scans).",
+        f"--fine-repeats {args.fine_repeats}{methods}` in {total:.0f} s (including simulating the three scans).",
         "",
         "Scans simulated at the paper's size (60 positions × 672 pixels × 512 bins of 2 ps, noise, jitter, "
-        "power drift, calibration spot). *preset* rows run the whole pipeline (coarse pass → fine grid → "
+        "power drift, calibration spot) and written to scan files; every row is a task of the `nlos-lab "
+        "sweep` path (`nlos_lab.sweep`: the `nlos-lab reconstruct` command with that setting), run one after "
+        "another in one process. *preset* rows run the whole pipeline (coarse pass → fine grid → "
         "filter → confidence → surfaces); *sweep* rows run the fine pass alone (`--box`) on the world-aligned "
         "box around the grid the balanced preset's coarse pass set up for `letters-iti` (larger than that "
         "tilted grid), changing one setting of `balanced` (3 mm voxels, pixels /2). "
-        "Times are medians of `runs` runs (settings whose first run took over 8 s are run `--fine-repeats` "
-        "times to keep the total near 5 minutes on 2 shared cores). Depth error: the largest, over the scene's "
+        "Times are the reconstruction file's `total_s` and `backprojection_s`, medians of `runs` runs (settings "
+        "whose first run took over 8 s are run `--fine-repeats` times to keep the total near 5 minutes on 2 "
+        "shared cores). Depth error: the largest, over the scene's "
         "planar targets (the patch; each letter), of |mode of the surface depths on the target's footprint − "
         "true depth|. Chamfer: mean of the two mean nearest-neighbour distances between the surface points "
         "and the true surface samples. Outliers: surface points more than 1 cm from the true surface. "
@@ -272,6 +290,83 @@ def main(argv=None) -> int:
     update_section(SECTION, body)
     print(f"wrote docs/benchmarks.md section and {PNG} in {total:.0f} s")
     return 0
+
+
+def measure_grid(args, work: Path, execute, n_pos: int, n_pix: int) -> list[list]:
+    """Simulate the scans, run the grid's tasks through the sweep path, return the table rows."""
+    scenes = {name: make_scene(name) for name in ("patch", "letters-iti", "mannequin")}
+    scan_paths, scans = {}, {}
+    for name, scene in scenes.items():
+        t0 = time.perf_counter()
+        scans[name] = simulate_scan(scene, setup=default_setup(n_positions=n_pos, n_pixels=n_pix), seed=7)
+        scan_paths[name] = write_scan(work / f"{name}.h5", scans[name])
+        print(f"simulated {name} ({n_pos} × {n_pix} × 512) in {time.perf_counter() - t0:.1f} s", flush=True)
+    methods = args.methods
+    execute(make_tasks([scan_paths["patch"]], work / "warm", presets="fast"))   # load the numba kernels
+    rounds = [0]
+
+    def run(scan_list, **axes) -> list[tuple[dict, list[dict]]]:
+        """Each task's summary rows over its runs: ``repeats`` runs, ``fine_repeats`` for slow ones."""
+        def round_tasks():
+            rounds[0] += 1
+            out = work / f"round{rounds[0]}"
+            out.mkdir()
+            return make_tasks(scan_list, out, methods=methods, **axes)
+
+        first = execute(round_tasks())
+        runs = [[r] for r in first]
+        n_max = max(args.repeats, args.fine_repeats)
+        for k in range(1, n_max):
+            want = [i for i, r in enumerate(first) if r["status"] == "done"
+                    and k < (args.fine_repeats if r["total_s"] > 8.0 else args.repeats)]
+            if not want:
+                break
+            tasks = round_tasks()
+            for i, row in zip(want, execute([tasks[i] for i in want]), strict=True):
+                runs[i].append(row)
+        return list(zip(first, runs, strict=True))
+
+    def label(setting: str, row: dict) -> str:
+        m = row["method"]
+        return setting if m in (None, "bp") else f"{setting}{METHOD_SEP}{m}"
+
+    def add(kind, scene_name, setting, first, runs, table):
+        if first["status"] != "done":
+            print(f"{kind} {scene_name} {setting}: {first['status']}: {first['reason']}", flush=True)
+            return None
+        m = summarise(runs, scenes[scene_name])
+        table.append(row(kind, scene_name, label(setting, first), m))
+        print(" | ".join(map(str, table[-1])), flush=True)
+        return m
+
+    table: list[list] = []
+    letters_box = None
+    names = {str(p): n for n, p in scan_paths.items()}
+    for first, runs in run(list(scan_paths.values()), presets="fast,balanced,fine"):
+        scene_name = names[first["scan"]]
+        m = add("preset", scene_name, first["preset"], first, runs, table)
+        if m is not None and scene_name == "letters-iti" and first["preset"] == "balanced" and letters_box is None:
+            corners = read_reconstruction(m["out"]).grid.corners()
+            letters_box = [f"{v:.6f}" for k in range(3) for v in (corners[:, k].min(), corners[:, k].max())]
+    if letters_box is None:
+        raise SystemExit("the balanced preset found no grid on letters-iti; the sweeps need its box")
+    letters = scan_paths["letters-iti"]
+    for first, runs in run([letters], presets="balanced", voxel_sizes="0.005,0.004,0.003,0.002,0.0017",
+                           box=letters_box):
+        add("sweep", "letters-iti", f"voxel size {float(first['voxel_size']) * 1e3:g} mm", first, runs, table)
+    for first, runs in run([letters], presets="balanced", downsamples="1,2,4,8", box=letters_box):
+        add("sweep", "letters-iti", f"downsampling /{first['downsample']}", first, runs, table)
+    subsets = []
+    for n in (60, 30, 15, 8):
+        n = min(n, n_pos)
+        path = work / f"letters-iti-{n}-positions.h5"
+        if not path.exists():
+            write_scan(path, subset_positions(scans["letters-iti"], n))
+            subsets.append((path, n))
+    counts = {str(p): n for p, n in subsets}
+    for first, runs in run([p for p, _ in subsets], presets="balanced", box=letters_box):
+        add("sweep", "letters-iti", f"positions {counts[first['scan']]}", first, runs, table)
+    return table
 
 
 if __name__ == "__main__":
