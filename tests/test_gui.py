@@ -201,20 +201,27 @@ def test_an_output_folder_that_does_not_exist_is_refused_before_anything_moves(q
 
 
 def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_path):
+    """`nlos-lab gui --sim --protocol letters-depth`: the rig images the protocol's scene (letters-iti), as
+    `nlos-lab scan --sim` would; a --scene that contradicts the protocol's is refused before any window."""
     import argparse
 
+    from nlos_lab.errors import NlosLabError
     from ui.cli import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    args = parser.parse_args(["--sim", "--scene", "letters-iti", "--seed", "4", "--protocol", "preview"])
-    assert args.sim and args.scene == "letters-iti" and args.seed == 4
+    args = parser.parse_args(["--sim", "--seed", "4", "--protocol", "letters-depth"])
+    assert args.sim and args.scene is None and args.seed == 4
     win = make_window(sim=args.sim, scene=args.scene, seed=args.seed, protocol=args.protocol, output_dir=tmp_path)
     qtbot.addWidget(win)
     qtbot.waitUntil(lambda: win.session.is_connected and not win.session.device_busy, timeout=WAIT_MS)
-    assert "letters-iti" in win.devices.notes.text() and win.protocol.name == "preview"
+    assert win.session.info.scene == "letters-iti" and "letters-iti" in win.devices.notes.text()
+    assert win.protocol.name == "letters-depth" and win.session.seed == 4
     qtbot.waitUntil(win.run_panel.start_btn.isEnabled, timeout=WAIT_MS)
     win.close()
+    bad = parser.parse_args(["--sim", "--scene", "mannequin", "--protocol", "letters-depth"])
+    with pytest.raises(NlosLabError, match="contradicts the protocol letters-depth, which names the scene letters-iti"):
+        make_window(sim=bad.sim, scene=bad.scene, seed=bad.seed, protocol=bad.protocol, output_dir=tmp_path)
 
 
 def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):

@@ -7,6 +7,7 @@ from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
 from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.scenes import make_scene
 from nlos_lab.simulate import simulate_scan
+from ui.world_frame import world_views
 
 pytest.importorskip("pytestqt")
 WAIT_MS = 30_000
@@ -46,9 +47,17 @@ def test_open_a_reconstruction_file_shows_its_stages_and_its_source_scan(qtbot, 
     assert window.open_file(path, "reconstruction")
     qtbot.waitUntil(lambda: window.banner.title_is("Reconstruction file opened"), timeout=WAIT_MS)
     qtbot.waitUntil(lambda: window.recon.renders > 0, timeout=WAIT_MS)
-    np.testing.assert_allclose(window.recon.items["filtered"].image, recon.filtered.max(axis=2))
-    np.testing.assert_allclose(window.recon.items["confidence"].image, recon.confidence.max(axis=2))
-    np.testing.assert_allclose(window.recon.items["depth"].image, recon.depth_map * 100, equal_nan=True, rtol=1e-6)
+    # the views show the file's stages resampled into the world frame, depth in mm
+    world = world_views(recon.grid, recon.filtered, recon.confidence, recon.depth_map)
+    np.testing.assert_allclose(window.recon.items["filtered"].image, world.filtered_max, equal_nan=True, rtol=1e-6)
+    np.testing.assert_allclose(window.recon.items["confidence"].image, world.confidence_max, equal_nan=True,
+                               rtol=1e-6)
+    shown_mm = window.recon.items["depth"].image
+    np.testing.assert_allclose(shown_mm, world.depth_m * 1e3, equal_nan=True, rtol=1e-6)
+    # every depth drawn is the depth of one of the file's columns (resampling moves columns, not depths)
+    columns_mm = recon.depth_map[np.isfinite(recon.depth_map)] * 1e3
+    drawn = shown_mm[np.isfinite(shown_mm)]
+    assert drawn.size and np.all(np.min(np.abs(drawn[:, None] - columns_mm[None, :]), axis=1) < 1e-3)
     assert "reconstruction" in window.recon.summary.text()
     qtbot.waitUntil(lambda: window.streak.renders > 0 and window.calibration.count("accepted") == 4, timeout=WAIT_MS)
 

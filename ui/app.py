@@ -6,22 +6,38 @@ import sys
 from pathlib import Path
 
 
-def make_window(*, sim: bool = False, scene: str = "patch", seed: int = 0, protocol: str | None = None,
+def make_window(*, sim: bool = False, scene: str | None = None, seed: int = 0, protocol: str | None = None,
                 output_dir: Path | None = None, refresh_ms: int = 100):
-    """Build the window (a QApplication must exist); with ``sim`` it starts connecting to the simulated rig."""
+    """Build the window (a QApplication must exist); with ``sim`` it starts connecting to the simulated rig.
+
+    The simulated scene is the protocol's [simulation] scene when it names one (as for ``nlos-lab scan
+    --sim``), else ``scene`` (default patch); a ``scene`` that contradicts the protocol's is refused.
+    """
+    from nlos_lab.errors import InvalidParameterError, NlosLabError
     from ui.main_window import MainWindow
 
+    if protocol and scene:
+        from nlos_lab.protocols import load_protocol
+
+        try:
+            named = load_protocol(protocol).scene
+        except NlosLabError:
+            named = None               # the window shows why the protocol does not load
+        if named and named != scene:
+            raise InvalidParameterError(f"--scene {scene} contradicts the protocol {protocol}, which names the "
+                                        f"scene {named}; leave out --scene (the protocol's scene is used)")
     win = MainWindow(refresh_ms=refresh_ms, output_dir=output_dir)
     if protocol:
         win.load_protocol(protocol)
     if sim:
+        scene = (win.protocol.scene if win.protocol is not None and win.protocol.scene else None) or scene or "patch"
         win.devices.scene.setCurrentText(scene)
         win.devices.seed.setValue(seed)
         win.connect_sim(scene, seed, False)
     return win
 
 
-def main(argv: list[str] | None = None, sim: bool = False, *, scene: str = "patch", seed: int = 0,
+def main(argv: list[str] | None = None, sim: bool = False, *, scene: str | None = None, seed: int = 0,
          protocol: str | None = None, output_dir: Path | None = None) -> int:
     """Run the bench GUI until its window closes. ``argv`` goes to Qt (e.g. ``["-platform", "offscreen"]``)."""
     from PySide6 import QtWidgets

@@ -15,8 +15,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sim", action="store_true",
                         help="connect to the simulated rig at start (simulated GD-2 on a pseudo-terminal, simulated "
                              "SC-1 on a pyusb backend, both driven by the real drivers)")
-    parser.add_argument("--scene", default="patch", choices=SCENES,
-                        help="hidden scene of the simulated rig (default patch)")
+    parser.add_argument("--scene", default=None, choices=SCENES,
+                        help="hidden scene of the simulated rig (default: the protocol's [simulation] scene, as "
+                             "for `nlos-lab scan --sim`, else patch)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated rig's noise (default 0)")
     parser.add_argument("--protocol", help="protocol file or shipped name (e.g. preview) to load at start")
     parser.add_argument("--out-dir", type=Path, default=None,

@@ -1,8 +1,10 @@
 """The bench window: docked panels around the live streak image.
 
 Left: devices, protocol, run control. Centre: the message banner and the live streak image. Right: the
-live reconstruction. Bottom: the calibration history and the event log. File menu: open a finished
-scan or reconstruction file into the same views. Simulation menu: fault injection on the simulated rig.
+reconstruction (world frame, seen from the wall) and, in a second tab, its surface points in 3D. Bottom:
+the calibration history, the event log and the final reconstruction. File menu: open a finished scan or
+reconstruction file into the same views, resume a partial scan, export a view as an image or the
+reconstruction as a figure. Simulation menu: fault injection on the simulated rig.
 
 Worker threads report through queued signals; the slots here only store data and mark views dirty,
 and a timer redraws the dirty views at most ``refresh_ms`` apart, so a burst of frames costs one redraw.
@@ -19,11 +21,18 @@ from PySide6 import QtCore, QtGui, QtWidgets
 
 from nlos_lab.errors import NlosLabError
 from nlos_lab.protocols import Protocol, load_protocol
+from nlos_lab.saturation import saturated_share
 from ui.errors import ErrorReport, describe_error
 from ui.files import FileLoader, LoadedReconstruction, LoadedScan
 from ui.panels import Banner, DevicesPanel, EventLog, ProtocolPanel, RunPanel, unique_path
+from ui.postscan import FinalReconstruction, FinishedReconstruction, ReconstructPanel
 from ui.session import BenchSession, DeviceInfo, ScanInfo
+from ui.view3d import SurfaceView3D
 from ui.views import CalibrationView, ReconView, StreakView
+from ui.world_frame import column_points
+
+#: image formats the view export writes (by the file name's suffix)
+EXPORT_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 Q = QtCore.Qt.ConnectionType.QueuedConnection
 DOCK = QtCore.Qt.DockWidgetArea
@@ -36,10 +45,19 @@ class MainWindow(QtWidgets.QMainWindow):
         self.output_dir = Path(output_dir) if output_dir is not None else Path.cwd()
         self.session = BenchSession(self)
         self.loader = FileLoader(self)
+        self.final = FinalReconstruction(self)
         self.protocol: Protocol | None = None
+        self.final_result: FinishedReconstruction | None = None
+        self.shown_reconstruction = None          # (reconstruction, name) in the views, for the figure export
+        self._pending_resume: Path | None = None      # resume this file once the right rig is connected
+        self._rig_opened_for: Path | None = None      # the file whose recorded rig was opened last
+        self._final_running = False               # a final reconstruction started and not yet reported
+        self._after_disconnect = None             # what to connect once the devices have closed
+        self._reconnecting = False                # closed, waiting for the devices to be idle to connect
         self.last_outcome = None
         self._scan_info: ScanInfo | None = None
         self._done = 0
+        self._already = 0
         self._active_s = 0.0
         self._running_since: float | None = None
 
@@ -48,6 +66,8 @@ class MainWindow(QtWidgets.QMainWindow):
         self.streak = StreakView()
         self.calibration = CalibrationView()
         self.recon = ReconView()
+        self.surface3d = SurfaceView3D()
+        self.post_panel = ReconstructPanel()
         self.log = EventLog()
         self.devices = DevicesPanel()
         self.protocol_panel = ProtocolPanel()
@@ -63,9 +83,11 @@ class MainWindow(QtWidgets.QMainWindow):
                 ("devices", "Devices", self.devices, DOCK.LeftDockWidgetArea),
                 ("protocol", "Protocol", self.protocol_panel, DOCK.LeftDockWidgetArea),
                 ("run", "Run control", self.run_panel, DOCK.LeftDockWidgetArea),
-                ("recon", "Live reconstruction", self.recon, DOCK.RightDockWidgetArea),
+                ("recon", "Reconstruction", self.recon, DOCK.RightDockWidgetArea),
+                ("surface3d", "3D surface", self.surface3d, DOCK.RightDockWidgetArea),
                 ("calibration", "Calibration history", self.calibration, DOCK.BottomDockWidgetArea),
-                ("log", "Event log", self.log, DOCK.BottomDockWidgetArea)):
+                ("log", "Event log", self.log, DOCK.BottomDockWidgetArea),
+                ("post", "Final reconstruction", self.post_panel, DOCK.BottomDockWidgetArea)):
             dock = QtWidgets.QDockWidget(title, self)
             dock.setObjectName(f"dock-{name}")
             dock.setWidget(widget)
@@ -75,6 +97,8 @@ class MainWindow(QtWidgets.QMainWindow):
             self.addDockWidget(area, dock)
             self.docks[name] = dock
         self.splitDockWidget(self.docks["calibration"], self.docks["log"], QtCore.Qt.Orientation.Horizontal)
+        self.splitDockWidget(self.docks["log"], self.docks["post"], QtCore.Qt.Orientation.Horizontal)
+        self.tabifyDockWidget(self.docks["recon"], self.docks["surface3d"])
         self._build_menus()
         self.statusBar().showMessage("not connected")
 
@@ -102,6 +126,12 @@ class MainWindow(QtWidgets.QMainWindow):
         s.snapshot.connect(self._on_snapshot, Q)
         self.loader.loaded.connect(self._on_file_loaded, Q)
         self.loader.error.connect(self.show_error, Q)
+        self.post_panel.reconstruct_requested.connect(self.start_final_reconstruction)
+        self.post_panel.cancel_requested.connect(self.final.cancel)
+        self.final.progress.connect(self.post_panel.set_progress, Q)
+        self.final.finished.connect(self._on_final_done, Q)
+        self.final.cancelled.connect(self._on_final_cancelled, Q)
+        self.final.error.connect(self._on_final_error, Q)
 
         self.timer = QtCore.QTimer(self)
         self.timer.setInterval(int(refresh_ms))
@@ -113,13 +143,18 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def showEvent(self, event: QtGui.QShowEvent) -> None:  # noqa: N802 - Qt's name
         super().showEvent(event)
-        if not self._laid_out:  # dock sizes apply once the window has its size
+        if not self._laid_out:  # dock sizes apply once the window has its size (again once it is laid out)
             self._laid_out = True
-            d = self.docks
-            self.resizeDocks([d["devices"], d["protocol"], d["run"]], [330, 330, 200], QtCore.Qt.Orientation.Vertical)
-            self.resizeDocks([d["devices"], d["recon"]], [340, 760], QtCore.Qt.Orientation.Horizontal)
-            self.resizeDocks([d["calibration"]], [300], QtCore.Qt.Orientation.Vertical)
-            self.resizeDocks([d["calibration"], d["log"]], [900, 700], QtCore.Qt.Orientation.Horizontal)
+            self.docks["recon"].raise_()
+            self._size_docks()
+            QtCore.QTimer.singleShot(0, self._size_docks)
+
+    def _size_docks(self) -> None:
+        d = self.docks
+        self.resizeDocks([d["devices"], d["protocol"], d["run"]], [300, 300, 230], QtCore.Qt.Orientation.Vertical)
+        self.resizeDocks([d["devices"], d["recon"]], [330, 860], QtCore.Qt.Orientation.Horizontal)
+        self.resizeDocks([d["calibration"]], [300], QtCore.Qt.Orientation.Vertical)
+        self.resizeDocks([d["calibration"], d["log"], d["post"]], [860, 560, 380], QtCore.Qt.Orientation.Horizontal)
 
     # menus ------------------------------------------------------------------------------------------
     def _build_menus(self) -> None:
@@ -127,6 +162,14 @@ class MainWindow(QtWidgets.QMainWindow):
         self.open_scan_action = m.addAction("Open &scan file…", self._open_scan_dialog)
         self.open_scan_action.setShortcut(QtGui.QKeySequence.StandardKey.Open)
         self.open_recon_action = m.addAction("Open &reconstruction file…", self._open_recon_dialog)
+        self.resume_action = m.addAction("Resume &partial scan…", self._resume_dialog)
+        m.addSeparator()
+        export = m.addMenu("&Export view as image")
+        self.export_actions = {}
+        for key, label in (("recon", "Reconstruction"), ("surface3d", "3D surface"), ("streak", "Streak image"),
+                           ("calibration", "Calibration history"), ("window", "Whole window")):
+            self.export_actions[key] = export.addAction(f"{label}…", lambda k=key: self._export_dialog(k))
+        self.export_figure_action = m.addAction("Export reconstruction &figure…", self._export_figure_dialog)
         m.addSeparator()
         m.addAction("&Quit", self.close).setShortcut(QtGui.QKeySequence.StandardKey.Quit)
         v = self.menuBar().addMenu("&View")
@@ -159,8 +202,30 @@ class MainWindow(QtWidgets.QMainWindow):
     # devices ----------------------------------------------------------------------------------------
     @QtCore.Slot(str, int, bool)
     def connect_sim(self, scene: str = "patch", seed: int = 0, realistic_timing: bool = False) -> None:
+        """Connect the simulated rig. The scene comes from where ``nlos-lab scan --sim`` takes it: the loaded
+        protocol's [simulation] scene when it names one (else ``scene``, the Devices panel's choice)."""
+        if self.protocol is not None and self.protocol.scene:
+            scene = self.protocol.scene
         self.statusBar().showMessage(f"connecting to the simulated rig (scene {scene})…")
         self.session.connect_sim(scene, seed, realistic_timing)
+
+    def _reconnect_sim(self, scene: str, seed: int, why: str) -> None:
+        """Close the simulated rig and open it again on ``scene`` with ``seed`` (when it has closed)."""
+        realistic = self.devices.realistic.isChecked()
+        self.devices.seed.setValue(seed)
+        self._reconnect(lambda: self.session.connect_sim(scene, seed, realistic), why)
+
+    def _reconnect(self, connect, why: str, *, tries: int = 50) -> None:
+        """Close the devices, then call ``connect`` (once they have closed). While a device operation (a status
+        read) is still running, wait for it (up to ``tries`` × 0.2 s)."""
+        if self.session.device_busy and tries > 0:
+            QtCore.QTimer.singleShot(200, lambda: self._reconnect(connect, why, tries=tries - 1))
+            return
+        self._after_disconnect = connect
+        self.log.add("note", why)
+        self.banner.show_message("info", "Reconnecting the simulated rig", why)
+        if not self.session.disconnect_bench():
+            self._after_disconnect = None
 
     @QtCore.Slot(str, str, str)
     def connect_real(self, galvo: str, camera: str, geometry: str = "") -> None:
@@ -174,9 +239,22 @@ class MainWindow(QtWidgets.QMainWindow):
         for note in info.notes:
             self.log.add("note", note)
         self.statusBar().showMessage(f"connected ({'simulated rig' if info.mode == 'sim' else 'real devices'})")
-        if self.banner.isVisible() and self.banner.level == "error":
+        if self.banner.isVisible() and (self.banner.level == "error"
+                                         or self.banner.title_is("Reconnecting the simulated rig")):
             self.banner.hide()
         self._update_controls()
+        if self._pending_resume is not None and self._after_disconnect is None:
+            QtCore.QTimer.singleShot(0, self._try_pending_resume)
+
+    def _try_pending_resume(self, tries: int = 100) -> None:
+        """Resume the file waiting for its rig, once the devices are idle (their status read done)."""
+        if self._pending_resume is None:
+            return
+        if self.session.device_busy and tries > 0:
+            QtCore.QTimer.singleShot(100, lambda: self._try_pending_resume(tries - 1))
+            return
+        path, self._pending_resume = self._pending_resume, None
+        self.resume_scan(path)
 
     @QtCore.Slot()
     def _on_disconnected(self) -> None:
@@ -184,6 +262,18 @@ class MainWindow(QtWidgets.QMainWindow):
         self.log.add("disconnected", "devices closed")
         self.statusBar().showMessage("not connected")
         self._update_controls()
+        connect, self._after_disconnect = self._after_disconnect, None
+        if connect is not None:
+            self._when_devices_idle(connect)
+
+    def _when_devices_idle(self, fn, tries: int = 100) -> None:
+        """Call ``fn`` once no device operation runs (the closing worker reports before it is idle)."""
+        if self.session.device_busy and tries > 0:
+            self._reconnecting = True
+            QtCore.QTimer.singleShot(50, lambda: self._when_devices_idle(fn, tries - 1))
+            return
+        self._reconnecting = False
+        fn()
 
     @QtCore.Slot(bool)
     def _on_busy(self, busy: bool) -> None:
@@ -207,12 +297,21 @@ class MainWindow(QtWidgets.QMainWindow):
             return False
         self.protocol = protocol
         self.protocol_panel.show_protocol(protocol)
+        self.devices.lock_scene(protocol.scene)
         if not self.run_panel.out_path.text().strip() or not self.run_panel.out_path.isModified():
             self.run_panel.out_path.setText(str(unique_path(self.output_dir / Path(protocol.output).name)))
+        if not self.session.scan_running:
+            self.run_panel.set_progress(0, protocol.n_positions, None)
         self.log.add("protocol", f"loaded {protocol.name}: {protocol.n_positions} positions")
         if self.banner.isVisible() and self.banner.title_is("Protocol not loaded"):
             self.banner.hide()
         self._update_controls()
+        info = self.session.info
+        if (info is not None and info.mode == "sim" and protocol.scene and protocol.scene != info.scene
+                and not self.session.scan_running):
+            self._reconnect_sim(protocol.scene, self.session.seed,
+                                f"the protocol {protocol.name} names the scene {protocol.scene}; the simulated rig "
+                                f"showed {info.scene}: reconnecting it on {protocol.scene}")
         return True
 
     def _dry_run(self) -> None:
@@ -231,22 +330,96 @@ class MainWindow(QtWidgets.QMainWindow):
             self.run_panel.out_path.setText(out)
         info = self.session.info
         if info is not None and info.mode == "sim" and self.protocol.scene and self.protocol.scene != info.scene:
-            self.log.add("note", f"the protocol names scene {self.protocol.scene!r}; the connected rig shows "
-                                 f"{info.scene!r}")
+            self.show_error(ErrorReport("Scan not started", f"the protocol names the scene {self.protocol.scene}, "
+                                        f"the simulated rig shows {info.scene}",
+                                        "Disconnect and connect the simulated rig again (it then takes the "
+                                        "protocol's scene), or load the protocol again."))
+            return False
         ok = self.session.start_scan(self.protocol, Path(out), settle_s=self.run_panel.settle.value() / 1000,
                                      live=self.run_panel.live.isChecked())
         if ok:
-            self.banner.hide()
-            self.streak.clear()
-            self.calibration.clear()
-            self.recon.clear()
-            self.streak.follow.setChecked(True)
-            self._done, self._active_s, self._running_since = 0, 0.0, time.monotonic()
-            self.last_outcome = None
-            self.run_panel.set_progress(0, self.protocol.n_positions, None)
-            self.run_panel.set_state("starting", can_start=False)
-            self.log.add("start", f"{self.protocol.name} into {out}")
-            self._update_controls()
+            self._scan_began(self.protocol.n_positions, 0, f"{self.protocol.name} into {out}")
+        return ok
+
+    def _scan_began(self, n_positions: int, already: int, what: str) -> None:
+        self.banner.hide()
+        self.streak.clear()
+        self.calibration.clear()
+        self.recon.clear()
+        self.surface3d.clear()
+        self.streak.follow.setChecked(True)
+        self._done, self._already, self._active_s, self._running_since = already, already, 0.0, time.monotonic()
+        self.last_outcome = None
+        self.run_panel.set_progress(already, n_positions, None)
+        self.run_panel.set_state("starting", can_start=False)
+        self.log.add("start", what)
+        self._update_controls()
+
+    def resume_scan(self, path) -> bool:
+        """Finish the partial scan file ``path`` as ``nlos-lab scan --resume`` does: with the protocol stored in
+        it and, for a simulated scan, on the simulated rig it was started on (its recorded scene, seed and rig;
+        the window connects, or reconnects, to that rig first). A real-bench file needs its real devices."""
+        from nlos_lab.sequencer import check_same_bench, read_resume_info
+
+        title = "Scan not resumed"
+        if self.session.scan_running:
+            self.show_error(ErrorReport(title, "a scan is running", "Wait for it to end (or abort it) first."))
+            return False
+        try:
+            plan = read_resume_info(path)
+        except Exception as err:  # noqa: BLE001 - shown in the window
+            self.show_error(describe_error(err, title))
+            return False
+        if plan.acquired >= plan.positions:
+            self.show_error(ErrorReport(title, f"{plan.path} is complete: all {plan.positions} positions are "
+                                        "acquired", "Open it (File → Open scan file) or reconstruct it."))
+            return False
+        info, bench = self.session.info, self.session.bench
+        if plan.simulated:
+            if info is not None and info.mode != "sim":
+                self.show_error(ErrorReport(title, f"{plan.path} was started on the {plan.describe()}; the window "
+                                            "is connected to real devices",
+                                            "Disconnect the real devices; resuming then connects the simulated "
+                                            "rig the file was started on."))
+                return False
+            try:
+                same = bench is not None and check_same_bench(plan, bench) is None
+            except NlosLabError:
+                # opened for this file already: the scan runner then says what still differs
+                same = bench is not None and self._rig_opened_for == plan.path
+            if not same:
+                self._pending_resume = plan.path
+                if self.session.device_busy or self._after_disconnect is not None or self._reconnecting:
+                    QtCore.QTimer.singleShot(100, self._try_pending_resume)   # devices still settling
+                    return True
+                self._rig_opened_for = plan.path
+                settings = plan.sim_settings()
+                self.devices.seed.setValue(settings["seed"])
+                why = f"{plan.path.name} was started on the {plan.describe()}: "
+                if info is None:
+                    self.log.add("note", why + "connecting that rig")
+                    self.statusBar().showMessage(f"connecting to the simulated rig (scene {settings['scene']})…")
+                    self.session.connect_sim_to_resume(plan.path)
+                else:
+                    self._reconnect(lambda: self.session.connect_sim_to_resume(plan.path),
+                                    why + f"reconnecting the simulated rig (it showed the scene {info.scene}, "
+                                          f"seed {self.session.seed})")
+                return True
+        elif info is None or info.mode != "real":
+            self.show_error(ErrorReport(title, f"{plan.path} was recorded on a real bench",
+                                        "Connect the real devices of that bench first, then resume."))
+            return False
+        if self.session.device_busy:
+            self._pending_resume = plan.path
+            QtCore.QTimer.singleShot(100, self._try_pending_resume)
+            return True
+        self._rig_opened_for = None
+        ok = self.session.start_scan(None, plan.path, settle_s=self.run_panel.settle.value() / 1000,
+                                     live=self.run_panel.live.isChecked(), resume=True)
+        if ok:
+            self._scan_began(plan.positions, plan.acquired,
+                             f"resuming {plan.protocol.name} in {plan.path}: {plan.positions - plan.acquired} of "
+                             f"{plan.positions} positions to acquire")
         return ok
 
     def _pause(self) -> None:
@@ -270,6 +443,7 @@ class MainWindow(QtWidgets.QMainWindow):
         self.calibration.set_tolerances(cal.jitter_tolerance_s, cal.power_tolerance)
         self.devices.set_scanning()
         self.run_panel.set_state("running", can_start=False, detail=f"{info.protocol.name} → {info.out_path.name}")
+        self.post_panel.set_running(self._final_running, can_run=False)
 
     @QtCore.Slot(object)
     def _on_scan_event(self, ev) -> None:
@@ -285,6 +459,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.calibration.add("accepted", ev.position, ev.jitter_s, ev.power)
             if ev.image is not None:
                 self.streak.add_accepted(ev.position, ev.image)
+                self.calibration.set_saturation(ev.position, float(saturated_share(ev.image)))
         elif kind == "rejected":
             self.calibration.add("rejected", ev.position, ev.jitter_s, ev.power)
         elif kind == "fault":
@@ -336,6 +511,8 @@ class MainWindow(QtWidgets.QMainWindow):
                                                          f"in {path}."))
         if info is not None and info.out_path.exists():  # the next scan goes to a new file
             self.run_panel.out_path.setText(str(unique_path(info.out_path)))
+            if outcome is not None and outcome.acquired > 0:
+                self._set_post_source(info.out_path, f"{outcome.acquired} of {outcome.positions} positions")
         self._update_controls()
         self.session.refresh_status()
 
@@ -346,16 +523,19 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def seconds_left(self) -> float | None:
         info = self._scan_info
-        if info is None or self._done == 0:
+        here = self._done - self._already          # positions acquired by this run (a resumed one had some)
+        if info is None or here <= 0:
             return None
         active = self._active_s + (time.monotonic() - self._running_since if self._running_since else 0.0)
-        return active / self._done * (info.protocol.n_positions - self._done)
+        return active / here * (info.protocol.n_positions - self._done)
 
     @QtCore.Slot(object)
     def _on_snapshot(self, snap) -> None:
         self.recon.show_volume(snap.grid, snap.filtered, snap.confidence, snap.depth_map,
                                f"live: {snap.positions} positions backprojected "
                                f"({snap.update_s * 1e3:.0f} ms for the last)")
+        self.surface3d.show_points(column_points(snap.grid, snap.depth_map)[0],
+                                   f"live: surface points after {snap.positions} positions (coarse grid)")
 
     # files ------------------------------------------------------------------------------------------
     def _open_scan_dialog(self) -> None:
@@ -390,23 +570,38 @@ class MainWindow(QtWidgets.QMainWindow):
                 snap = result.snapshot
                 self.recon.show_volume(snap.grid, snap.filtered, snap.confidence, snap.depth_map,
                                        f"{result.path.name}: coarse reconstruction of {snap.positions} positions")
+                self.surface3d.show_points(column_points(snap.grid, snap.depth_map)[0],
+                                           f"{result.path.name}: surface points of the coarse reconstruction")
             else:
                 self.recon.clear()
+                self.surface3d.clear()
+            if result.scan.acquired.any() and not getattr(result.scan, "is_paired", False):
+                self._set_post_source(result.path, f"{int(result.scan.acquired.sum())} of "
+                                                        f"{result.scan.setup.n_positions} positions")
             self.banner.show_message("info", "Scan file opened", f"{result.path}: {int(result.scan.acquired.sum())}"
                                      f" of {result.scan.setup.n_positions} positions acquired")
             self.statusBar().showMessage(f"showing {result.path}")
         elif isinstance(result, LoadedReconstruction):
             rec = result.recon
-            self.recon.show_volume(rec.grid, rec.filtered, rec.confidence, rec.depth_map,
-                                   f"{result.path.name}: reconstruction ({len(rec.points)} surface points)")
+            self._show_reconstruction(rec, result.path.name)
             if result.scan is not None:
                 self._show_scan(result.scan)
+                self._set_post_source(result.scan.path, "the source scan of the reconstruction")
             else:
                 self.streak.clear()
                 self.calibration.clear()
             self.banner.show_message("info", "Reconstruction file opened", str(result.path),
                                      f"Streak images not shown: {result.scan_note}." if result.scan_note else "")
             self.statusBar().showMessage(f"showing {result.path}")
+
+    def _show_reconstruction(self, rec, name: str) -> None:
+        """A finished reconstruction (file or result) in the reconstruction and 3D views."""
+        method = (rec.parameters or {}).get("method", "bp")
+        preset = (rec.parameters or {}).get("preset", "")
+        what = f"{name}: reconstruction ({method}{', ' + preset if preset else ''}; {len(rec.points)} surface points)"
+        self.recon.show_volume(rec.grid, rec.filtered, rec.confidence, rec.depth_map, what)
+        self.surface3d.show_points(rec.points, f"{name}: surface points")
+        self.shown_reconstruction = (rec, name)
 
     def _show_scan(self, loaded: LoadedScan) -> None:
         scan = loaded.scan
@@ -418,6 +613,7 @@ class MainWindow(QtWidgets.QMainWindow):
         acquired = [int(i) for i in np.flatnonzero(scan.acquired)]
         for i in acquired:
             self.streak.add_accepted(i, scan.images[i])
+            self.calibration.set_saturation(i, float(saturated_share(scan.images[i])))
         self.streak.follow.setChecked(False)
         if acquired:
             self.streak.position.setValue(acquired[-1])
@@ -439,10 +635,160 @@ class MainWindow(QtWidgets.QMainWindow):
                 self.log.add(kind, reason, int(ev["position"]), ev["time"].decode() if isinstance(
                     ev["time"], bytes) else str(ev["time"]))
 
+    def _resume_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "Resume a partial scan file", str(self.output_dir),
+                                                        "Scan files (*.h5 *.hdf5);;All files (*)")
+        if path:
+            self.resume_scan(path)
+
+    # the final reconstruction -----------------------------------------------------------------------
+    @QtCore.Slot(str, str)
+    def start_final_reconstruction(self, preset: str = "balanced", method: str = "bp") -> bool:
+        """Reconstruct the panel's scan file with ``preset`` and ``method`` on a worker thread."""
+        path = self.post_panel.scan_path
+        title = "Reconstruction not started"
+        if path is None:
+            self.show_error(ErrorReport(title, "no scan file to reconstruct",
+                                        "Run a scan, or open a scan file (File → Open scan file)."))
+            return False
+        if self.session.scan_running:
+            self.show_error(ErrorReport(title, "a scan is running", "Wait for it to end, then reconstruct."))
+            return False
+        if not self.final.start(path, preset, method):
+            self.show_error(ErrorReport(title, "a reconstruction is already running", "Wait, or press Cancel."))
+            return False
+        self._final_running = True
+        self.post_panel.set_running(True, can_run=False)
+        self.post_panel.set_progress(0.0, f"reconstructing {path.name} (preset {preset}, method {method})…")
+        self.log.add("note", f"final reconstruction of {path} started: preset {preset}, method {method}")
+        self._update_controls()
+        return True
+
+    @QtCore.Slot(object)
+    def _on_final_done(self, done: FinishedReconstruction) -> None:
+        self._final_running = False
+        self.final_result = done
+        rec = done.recon
+        self._show_reconstruction(rec, done.out_path.name)
+        self.docks["recon"].raise_()
+        t = rec.timings.get("total_s", float("nan"))
+        msg = (f"{done.out_path}: preset {done.preset}, method {done.method}, {len(rec.points)} surface points, "
+               f"{t:.1f} s")
+        self.post_panel.set_progress(1.0, f"written {done.out_path.name} ({t:.1f} s)")
+        self.post_panel.set_running(False, can_run=self._can_reconstruct())
+        self.banner.show_message("info", "Reconstruction complete", msg)
+        self.log.add("done", f"final reconstruction: {msg}")
+        self._update_controls()
+
+    @QtCore.Slot(str)
+    def _on_final_cancelled(self, what: str) -> None:
+        self._final_running = False
+        self.post_panel.set_progress(0.0, f"{what}; nothing was written")
+        self.post_panel.set_running(False, can_run=self._can_reconstruct())
+        self.log.add("note", what)
+        self._update_controls()
+
+    @QtCore.Slot(object)
+    def _on_final_error(self, report: ErrorReport) -> None:
+        self._final_running = False
+        self.post_panel.set_progress(0.0, "failed: see the banner")
+        self.post_panel.set_running(False, can_run=self._can_reconstruct())
+        self.show_error(report)
+
+    def _set_post_source(self, path, note: str = "") -> None:
+        """The scan file the final reconstruction panel works on."""
+        self.post_panel.set_source(path, note)
+        self._update_controls()
+
+    def _can_reconstruct(self) -> bool:
+        return self.post_panel.scan_path is not None and not self.session.scan_running and not self._final_running
+
+    # export -----------------------------------------------------------------------------------------
+    def _export_widget(self, which: str) -> QtWidgets.QWidget:
+        return {"recon": self.recon, "surface3d": self.surface3d, "streak": self.streak,
+                "calibration": self.calibration, "window": self}[which]
+
+    def _export_dialog(self, which: str) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Export the view as an image",
+                                                        str(self.output_dir / f"{which}.png"),
+                                                        "Images (*.png *.jpg *.bmp)")
+        if path:                                    # the dialog has asked before replacing a file
+            self.export_view(path, which, overwrite=True)
+
+    def export_view(self, path, which: str = "recon", *, overwrite: bool = False) -> bool:
+        """Write what the view ``which`` shows now ("recon", "surface3d", "streak", "calibration", "window") as
+        an image file; the format follows the suffix (.png, .jpg, .bmp). An existing file is refused unless
+        ``overwrite``."""
+        path = Path(path)
+        title = "View not exported"
+        try:
+            if path.suffix.lower() not in EXPORT_SUFFIXES:
+                raise NlosLabError(f"cannot write a {path.suffix or 'suffix-less'} image ({path.name}); "
+                                   f"name the file with one of {', '.join(EXPORT_SUFFIXES)}")
+            if path.exists() and not overwrite:
+                raise NlosLabError(f"{path} already exists; refusing to overwrite it (pick another name)")
+            if not path.parent.is_dir():
+                raise NlosLabError(f"the folder {path.parent} does not exist")
+            self.refresh_views()
+            for view in (self.streak, self.calibration, self.recon, self.surface3d):
+                view.render()                      # draw anything still pending before the grab
+            if which in self.docks:                 # a view behind another tab: bring it up, laid out
+                self.docks[which].show()
+                self.docks[which].raise_()
+                QtWidgets.QApplication.sendPostedEvents()
+                QtWidgets.QApplication.processEvents()
+            image = self._export_widget(which).grab()
+            if not image.save(str(path)):
+                raise NlosLabError(f"Qt could not write {path}")
+        except Exception as err:  # noqa: BLE001 - shown in the window
+            self.show_error(describe_error(err, title))
+            return False
+        self.log.add("note", f"exported the {which} view to {path}")
+        self.statusBar().showMessage(f"exported {path}")
+        return True
+
+    def _figure_function(self):
+        """The figure writer of ``nlos_lab.figures``, when the installation has it."""
+        try:
+            from nlos_lab import figures
+        except ImportError:
+            return None
+        return getattr(figures, "write_figure", None)
+
+    def _export_figure_dialog(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getSaveFileName(self, "Export the reconstruction as a figure",
+                                                        str(self.output_dir / "reconstruction.png"),
+                                                        "Figures (*.png *.svg *.pdf)")
+        if path:                                    # the dialog has asked before replacing a file
+            self.export_figure(path, overwrite=True)
+
+    def export_figure(self, path, *, overwrite: bool = False) -> bool:
+        """Write the shown reconstruction as the publication figure of ``nlos-lab plot`` (nlos_lab.figures:
+        world-frame mm, scale and colour bars; .png, .svg or .pdf); without that module, the reconstruction
+        view's image."""
+        write_figure = self._figure_function()
+        if write_figure is None:
+            return self.export_view(path, "recon", overwrite=overwrite)
+        if self.shown_reconstruction is None:
+            self.show_error(ErrorReport("Figure not exported", "no reconstruction is shown",
+                                        "Open a reconstruction file, or run the final reconstruction, first."))
+            return False
+        rec, name = self.shown_reconstruction
+        try:
+            write_figure(rec, path, overwrite=overwrite, recon_name=name)
+        except Exception as err:  # noqa: BLE001 - shown in the window
+            self.show_error(describe_error(err, "Figure not exported"))
+            return False
+        self.log.add("note", f"exported the figure of {name} to {path}")
+        return True
+
     # errors, controls, redraw -----------------------------------------------------------------------
     @QtCore.Slot(object)
     def show_error(self, report: ErrorReport) -> None:
         """Show an error in the banner and the event log (never a traceback)."""
+        if report.title in ("Connect failed", "Disconnect failed", "Disconnect refused"):
+            self._pending_resume = None           # the resume waiting for that rig does not happen
+            self._after_disconnect = None
         self.banner.show_report(report)
         self.log.add("error", f"{report.title}: {report.message} — {report.remedy}")
         self.statusBar().showMessage(report.title)
@@ -465,6 +811,9 @@ class MainWindow(QtWidgets.QMainWindow):
             a.setEnabled(sim)
         self.open_scan_action.setEnabled(not s.scan_running)
         self.open_recon_action.setEnabled(not s.scan_running)
+        self.resume_action.setEnabled(not s.scan_running)
+        if not self._final_running:
+            self.post_panel.set_running(False, can_run=self._can_reconstruct())
 
     @QtCore.Slot()
     def refresh_views(self) -> None:
@@ -474,7 +823,7 @@ class MainWindow(QtWidgets.QMainWindow):
         taking turns, so one event-loop pass never pays for all of them at once (offscreen, each redraw of
         those costs 20–40 ms of software rendering).
         """
-        heavy = (self.streak, self.calibration, self.recon)
+        heavy = (self.streak, self.calibration, self.recon, self.surface3d)
         start = getattr(self, "_next_view", 0)
         for k in range(len(heavy)):
             if heavy[(start + k) % len(heavy)].render():
@@ -489,6 +838,8 @@ class MainWindow(QtWidgets.QMainWindow):
 
     def closeEvent(self, event: QtGui.QCloseEvent) -> None:  # noqa: N802 - Qt's name
         self.timer.stop()
+        self.final.cancel()
         self.session.shutdown()
         self.loader.wait()
+        self.final.wait()
         super().closeEvent(event)

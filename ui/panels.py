@@ -55,7 +55,7 @@ class DevicesPanel(QtWidgets.QWidget):
         self.galvo_port = QtWidgets.QLineEdit()
         self.galvo_port.setPlaceholderText("/dev/ttyUSB0 or socket://host:port")
         self.camera_addr = QtWidgets.QLineEdit()
-        self.camera_addr.setPlaceholderText("VID:PID[:SERIAL], e.g. 1209:5c01")
+        self.camera_addr.setPlaceholderText("VID:PID[:SERIAL] (1209:5c01) or remoteex://HOST[:PORT]")
         self.geometry_file = QtWidgets.QLineEdit()
         self.geometry_file.setPlaceholderText("optional: a scan file of this bench")
         self.geometry_file.setToolTip("bench geometry (origins, wall pixels, calibration spot) from an earlier "
@@ -102,10 +102,26 @@ class DevicesPanel(QtWidgets.QWidget):
         self._mode_changed()
         self.set_connected(None)
 
+    def lock_scene(self, scene: str | None) -> None:
+        """The loaded protocol names the simulated scene (None: it names none, the operator picks one)."""
+        self._scene_locked = scene
+        if scene:
+            if self.scene.findText(scene) < 0:
+                self.scene.addItem(scene)          # a mesh file named by the protocol
+            self.scene.setCurrentText(scene)
+            self.scene.setToolTip(f"the loaded protocol names the scene {scene}")
+        else:
+            self.scene.setToolTip("hidden scene of the simulated rig (a protocol's [simulation] scene "
+                                  "takes its place when it names one)")
+        if not getattr(self, "_connected", False):
+            self._mode_changed()
+
     def _mode_changed(self) -> None:
         sim = self.sim_radio.isChecked()
         for w in (self.scene, self.seed, self.realistic):
             w.setEnabled(sim)
+        if getattr(self, "_scene_locked", None):
+            self.scene.setEnabled(False)
         for w in (self.galvo_port, self.camera_addr, self.geometry_file):
             w.setEnabled(not sim)
 
@@ -242,8 +258,8 @@ class ProtocolPanel(QtWidgets.QWidget):
                               else "only when needed")]),
         ]
         spots = protocol.spots_m
-        sections[0][1].append(("wall spots", f"x {spots[:, 0].min() * 100:.1f}…{spots[:, 0].max() * 100:.1f} cm, "
-                                             f"y {spots[:, 1].min() * 100:.1f}…{spots[:, 1].max() * 100:.1f} cm"))
+        sections[0][1].append(("wall spots", f"x {spots[:, 0].min() * 1e3:.0f}…{spots[:, 0].max() * 1e3:.0f} mm, "
+                                             f"y {spots[:, 1].min() * 1e3:.0f}…{spots[:, 1].max() * 1e3:.0f} mm"))
         for title, rows in sections:
             top = QtWidgets.QTreeWidgetItem([title, ""])
             for k, v in rows:
@@ -424,11 +440,19 @@ class Banner(QtWidgets.QFrame):
 
 
 def unique_path(path: Path) -> Path:
-    """``path``, or ``name-1.h5``, ``name-2.h5``… if it exists (a new scan never overwrites one)."""
+    """``path``, or ``name-1.h5``, ``name-2.h5``… if it exists (a new scan never overwrites one).
+
+    A ``path`` that is itself such a numbered name (``paper-60-1.h5`` while ``paper-60.h5`` exists) counts
+    on from its base name, so suffixes never pile up (``paper-60-2.h5``, not ``paper-60-1-1.h5``)."""
+    path = Path(path)
     if not path.exists():
         return path
+    stem = path.stem
+    numbered = re.fullmatch(r"(.+)-(\d+)", stem)
+    if numbered and path.with_name(numbered.group(1) + path.suffix).exists():
+        stem = numbered.group(1)
     for k in range(1, 10_000):
-        cand = path.with_name(f"{path.stem}-{k}{path.suffix}")
+        cand = path.with_name(f"{stem}-{k}{path.suffix}")
         if not cand.exists():
             return cand
     return path

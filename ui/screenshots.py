@@ -1,10 +1,14 @@
-"""Render the bench window offscreen during and after a simulated scan into PNG screenshots.
+"""Render the bench window during and after a simulated scan into PNG screenshots.
 
-    QT_QPA_PLATFORM=offscreen .venv/bin/python -m ui.screenshots [--out docs/screenshots] [--protocol paper-60]
+    Xvfb :99 -screen 0 1920x1200x24 &
+    DISPLAY=:99 .venv/bin/python -m ui.screenshots [--out docs/screenshots] [--protocol letters-depth]
 
 Runs the protocol on the simulated rig (its [simulation] scene), injects one laser pointing shift so that
 the calibration history shows a rejected frame and its retake, grabs the window when about half the
-positions are in (``gui-mid-scan.png``) and once the scan is complete (``gui-after-scan.png``).
+positions are in (``gui-mid-scan.png``), then runs the final reconstruction from the window and grabs it
+with its result (``gui-after-scan.png``) and with the 3D surface view raised (``gui-3d.png``). Under a real
+X server (Xvfb with Mesa) the 3D view is OpenGL; without a display the script runs offscreen and the 3D
+view is its 2D fallback.
 """
 
 from __future__ import annotations
@@ -30,10 +34,13 @@ def _spin(app, cond, timeout_s: float) -> bool:
 
 
 def main(argv=None) -> int:
-    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
     ap = argparse.ArgumentParser(prog="python -m ui.screenshots", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshots"), help="folder for the PNG files")
-    ap.add_argument("--protocol", default="paper-60", help="protocol to scan (default paper-60)")
+    ap.add_argument("--protocol", default="letters-depth",
+                    help="protocol to scan (default letters-depth: the letters I, T, I, 60 positions)")
+    ap.add_argument("--preset", default="balanced", help="preset of the final reconstruction (default balanced)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
     ap.add_argument("--settle-ms", type=float, default=40.0,
                     help="settle time per position in ms, so that the mid-scan grab finds the scan running")
@@ -72,11 +79,27 @@ def main(argv=None) -> int:
         win.grab().save(str(mid))
         _spin(app, lambda: win.last_outcome is not None and not win.session.scan_running, 600)
         _spin(app, lambda: False, 0.5)
+        state = win.last_outcome.state if win.last_outcome is not None else "unknown"
+        # the final reconstruction, from the window's own panel
+        win.post_panel.preset.setCurrentText(args.preset)
+        win.post_panel.run_btn.click()
+        _spin(app, lambda: not win._final_running, 600)
+        if win.final_result is None:
+            print("the final reconstruction did not finish: " + win.banner.plain_text(), file=sys.stderr)
+            return 1
+        _spin(app, lambda: win.recon.renders > 0 and win.final_result is not None
+              and win.final_result.out_path.name in win.recon.summary.text(), 60)
+        _spin(app, lambda: False, 0.5)
         after = args.out / "gui-after-scan.png"
         win.grab().save(str(after))
-        state = win.last_outcome.state if win.last_outcome is not None else "unknown"
+        win.docks["surface3d"].raise_()
+        _spin(app, lambda: win.surface3d.renders > 0, 30)
+        _spin(app, lambda: False, 1.0)
+        view3d = args.out / "gui-3d.png"
+        win.grab().save(str(view3d))
+        mode = win.surface3d.mode
         win.close()
-    print(f"wrote {mid} and {after} (scan {state})")
+    print(f"wrote {mid}, {after} and {view3d} (scan {state}, 3D view: {mode}, platform {app.platformName()})")
     return 0
 
 

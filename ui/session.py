@@ -160,27 +160,44 @@ class BenchSession(QObject):
     # devices --------------------------------------------------------------------------------------------
     def connect_sim(self, scene: str = "patch", seed: int = 0, realistic_timing: bool = False) -> bool:
         """Start the simulated rig and open the real drivers on it."""
-        if scene not in SCENES:
+        if scene not in SCENES and not scene.lower().endswith((".obj", ".ply")):   # a protocol may name a mesh
             self.error.emit(describe_error(InvalidParameterError(
-                f"unknown scene {scene!r}; choose one of {', '.join(SCENES)}"), "Connect failed"))
+                f"unknown scene {scene!r}; choose one of {', '.join(SCENES)} (or an .obj/.ply mesh)"),
+                "Connect failed"))
             return False
 
         def work():
             from sim_devices.bench import open_sim_bench
 
-            bench = open_sim_bench(scene, seed=seed, realistic_timing=realistic_timing)
-            try:
-                bench.galvo.open()
-                bench.camera.open()
-                info = DeviceInfo("sim", f"{bench.galvo_pty} (simulated GD-2)", _identity_text(bench.galvo),
-                                  "pyusb backend (simulated SC-1)", _identity_text(bench.camera),
-                                  bench.camera.n_pixels, bench.camera.n_bins, scene=scene)
-            except BaseException:
-                bench.close()
-                raise
-            self._set_bench(bench, info, seed)
+            self._open_sim(open_sim_bench(scene, seed=seed, realistic_timing=realistic_timing), scene, seed)
 
         return self._device_task("Connect failed", work)
+
+    def connect_sim_to_resume(self, scan_path) -> bool:
+        """Start the simulated rig a partial scan file was started on (its recorded scene, seed and rig, as
+        ``nlos-lab scan --resume FILE --sim`` does) and open the real drivers on it."""
+
+        def work():
+            from nlos_lab.scripting import open_sim_bench_to_resume
+            from nlos_lab.sequencer import read_resume_info
+
+            settings = read_resume_info(scan_path).sim_settings()
+            bench = open_sim_bench_to_resume(scan_path)
+            self._open_sim(bench, settings["scene"], settings["seed"])
+
+        return self._device_task("Connect failed", work)
+
+    def _open_sim(self, bench, scene: str, seed: int) -> None:
+        try:
+            bench.galvo.open()
+            bench.camera.open()
+            info = DeviceInfo("sim", f"{bench.galvo_pty} (simulated GD-2)", _identity_text(bench.galvo),
+                              "pyusb backend (simulated SC-1)", _identity_text(bench.camera),
+                              bench.camera.n_pixels, bench.camera.n_bins, scene=scene)
+        except BaseException:
+            bench.close()
+            raise
+        self._set_bench(bench, info, seed)
 
     def connect_real(self, galvo_port: str, camera_address: str, geometry_scan: str = "") -> bool:
         """Open the GD-2 on ``galvo_port`` and the SC-1 at ``camera_address`` ("VID:PID[:SERIAL]").
@@ -199,15 +216,15 @@ class BenchSession(QObject):
             return False
 
         def work():
+            from drivers.cameras import camera_from_address
             from drivers.gd2 import GD2Galvo
-            from drivers.sc1 import SC1Camera
             from nlos_lab.geometry import default_setup
             from nlos_lab.noise import default_calibration_spot
             from sim_devices.usb_bridge import ENV_VAR, backend_from_env
 
             galvo = GD2Galvo(galvo_port)
             backend = backend_from_env()       # $NLOS_SC1_SIM: a camera served by `nlos-lab sim-devices`
-            camera = SC1Camera.from_address(camera_address, backend=backend)
+            camera = camera_from_address(camera_address, backend=backend)
             notes = [f"camera reached through {ENV_VAR}={os.environ[ENV_VAR]}"] if backend is not None else []
             try:
                 galvo.open()
@@ -293,10 +310,13 @@ class BenchSession(QObject):
         return self._device_task("Dry run failed", lambda: self.dry_run_done.emit(dry_run(protocol, bench)))
 
     # the scan -------------------------------------------------------------------------------------------
-    def start_scan(self, protocol: Protocol, out_path, *, settle_s: float = 0.0, live: bool = True) -> bool:
-        """Start ``protocol`` into the new file ``out_path`` on the scan thread."""
+    def start_scan(self, protocol: Protocol | None, out_path, *, settle_s: float = 0.0, live: bool = True,
+                   resume: bool = False) -> bool:
+        """Start ``protocol`` into the new file ``out_path`` on the scan thread; with ``resume``, finish the
+        partial scan file ``out_path`` with the protocol stored in it (``protocol`` None), as
+        ``nlos-lab scan --resume`` does."""
         out_path = Path(out_path)
-        title = "Scan not started"
+        title = "Scan not resumed" if resume else "Scan not started"
         try:
             if self.bench is None:
                 raise SequencerError("no bench is connected: connect the simulated rig or the real devices first")
@@ -304,20 +324,23 @@ class BenchSession(QObject):
                 raise SequencerError("a scan is already running")
             if self.device_busy:
                 raise SequencerError("a device operation is still running; wait for it to finish")
-            if out_path.exists():
+            if resume and not out_path.is_file():
+                raise ScanFileError(f"{out_path} does not exist; pick the partial scan file to finish")
+            if not resume and out_path.exists():
                 raise ScanFileError(f"{out_path} already exists; the GUI never overwrites a scan (pick another "
-                                    "output file, or finish a partial scan with nlos-lab scan --resume)")
+                                    "output file, or finish a partial scan with File → Resume partial scan)")
             if not out_path.parent.is_dir():
                 raise ScanFileError(f"the output folder {out_path.parent} does not exist")
             if not settle_s >= 0:
                 raise InvalidParameterError(f"settle time must be >= 0 s, got {settle_s!r}")
             attrs = {"simulation_seed": self.seed} if self.info is not None and self.info.mode == "sim" else {}
-            runner = ScanRunner(protocol, self.bench, out_path, on_event=None, stop_when_paused=False,
-                                settle_s=settle_s, file_attrs=attrs)
+            runner = ScanRunner(protocol, self.bench, out_path, resume=resume, on_event=None,
+                                stop_when_paused=False, settle_s=settle_s, file_attrs=attrs)
         except BaseException as err:  # noqa: BLE001 - shown in the window
             self.error.emit(describe_error(err, title))
             return False
-        info = ScanInfo(runner, protocol, out_path, calibration_spot=self.bench.calibration_spot)
+        info = ScanInfo(runner, runner.protocol, out_path, calibration_spot=self.bench.calibration_spot)
+        info.extra["resume"] = resume
         runner.on_event = lambda ev: self._on_scan_event(info, ev, live)
         self.scan = info
         self._scan_active = True

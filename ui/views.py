@@ -13,11 +13,31 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6 import QtCore, QtWidgets
 
+from ui.world_frame import world_views
+
 pg.setConfigOptions(antialias=False, background="w", foreground="k")
 
 NS = 1e9
 PS = 1e12
-CM = 100.0
+MM = 1e3
+PLACEHOLDER_X_MM = (-150.0, 150.0)      # the hidden space in front of the paper's 25 cm × 40 cm wall
+PLACEHOLDER_Y_MM = (-100.0, 100.0)
+PLACEHOLDER_PIXELS = 672
+PLACEHOLDER_TIME_NS = 1.024
+
+
+def fixed_unit_axes(plot) -> None:
+    """Axes that keep the unit of their label: no SI prefix rescaling (which turns "ns" into "mms" and labels
+    a unitless axis "(x0.001)")."""
+    for name in ("left", "bottom", "right", "top"):
+        plot.getAxis(name).enableAutoSIPrefix(False)
+
+
+def world_axes(plot) -> None:
+    """World-frame axes in mm, as seen from the wall."""
+    fixed_unit_axes(plot)
+    plot.setLabel("bottom", "x", units="mm")
+    plot.setLabel("left", "y", units="mm")
 
 
 def _finite_levels(values: np.ndarray, fallback=(0.0, 1.0)) -> tuple[float, float]:
@@ -41,12 +61,16 @@ class StreakView(QtWidgets.QWidget):
     def __init__(self, parent=None):
         super().__init__(parent)
         self.plot = pg.PlotWidget()
+        fixed_unit_axes(self.plot.getPlotItem())
         self.plot.setLabel("bottom", "camera pixel")
         self.plot.setLabel("left", "arrival time", units="ns")
         self.plot.setMenuEnabled(False)
         self.image_item = pg.ImageItem(axisOrder="col-major")
         self.image_item.setColorMap(pg.colormap.get("inferno"))
         self.plot.addItem(self.image_item)
+        self.colour_bar = pg.ColorBarItem(colorMap=pg.colormap.get("inferno"), interactive=False, width=12,
+                                          label="log(1 + counts)")
+        self.colour_bar.setImageItem(self.image_item, insert_in=self.plot.getPlotItem())
         self.spot_marker = QtWidgets.QGraphicsRectItem()
         self.spot_marker.setPen(pg.mkPen("c", width=2))
         self.spot_marker.setVisible(False)
@@ -77,9 +101,12 @@ class StreakView(QtWidgets.QWidget):
         self.accepted: dict[int, np.ndarray] = {}
         self._latest: tuple[np.ndarray, str] | None = None
         self._pending = False
+        self._framed = False
         self.renders = 0
         self.image_item.clear()
         self.title.setText("no streak image yet")
+        # before the first frame: the paper's camera, 672 pixels × 512 bins of 2 ps
+        self.plot.setRange(xRange=(0, PLACEHOLDER_PIXELS), yRange=(0.0, PLACEHOLDER_TIME_NS), padding=0)
 
     def set_geometry(self, time_start_s: float, time_bin_s: float, n_positions: int, spot=None) -> None:
         """Place images on the time axis and mark the calibration spot (``CalibrationSpot`` or None)."""
@@ -126,9 +153,15 @@ class StreakView(QtWidgets.QWidget):
                 return True
             image, caption = self.accepted[i], f"position {i} (accepted)"
         shown = np.log1p(np.asarray(image, dtype=np.float32))
-        self.image_item.setImage(shown, levels=_finite_levels(shown))
+        levels = _finite_levels(shown)
+        self.image_item.setImage(shown, levels=levels)
+        self.colour_bar.setLevels(levels)
         p, t = shown.shape
-        self.image_item.setRect(QtCore.QRectF(0, self._t0_ns, p, t * self._dt_ns))
+        rect = QtCore.QRectF(0, self._t0_ns, p, t * self._dt_ns)
+        self.image_item.setRect(rect)
+        if not self._framed:
+            self.plot.setRange(rect, padding=0)
+            self._framed = True
         self.title.setText(f"{caption} — colour: log(1 + counts), max {int(np.max(image))} counts")
         self.renders += 1
         return True
@@ -138,7 +171,8 @@ class StreakView(QtWidgets.QWidget):
 
 
 class CalibrationView(QtWidgets.QWidget):
-    """Jitter (ps) and relative laser power per position; rejected frames (retakes) in red."""
+    """Jitter (ps), relative laser power and the share of saturated bins (%) per position; rejected frames
+    (retakes) in red."""
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -147,11 +181,17 @@ class CalibrationView(QtWidgets.QWidget):
         self.jitter_plot.setLabel("left", "jitter", units="ps")
         self.power_plot = self.glw.addPlot(row=0, col=1)
         self.power_plot.setLabel("left", "relative power")
-        for plot in (self.jitter_plot, self.power_plot):
+        self.saturation_plot = self.glw.addPlot(row=0, col=2)
+        self.saturation_plot.setLabel("left", "saturated bins", units="%")
+        for plot in (self.jitter_plot, self.power_plot, self.saturation_plot):
+            fixed_unit_axes(plot)
             plot.setLabel("bottom", "laser position")
             plot.showGrid(x=True, y=True, alpha=0.3)
             plot.setMenuEnabled(False)
         self.power_plot.setXLink(self.jitter_plot)
+        self.saturation_plot.setXLink(self.jitter_plot)
+        self.saturation_bars = pg.BarGraphItem(x=[], height=[], width=0.8, brush=(200, 60, 60))
+        self.saturation_plot.addItem(self.saturation_bars)
         self.series = {}
         for name, (symbol, colour) in {
             "accepted": ("o", (30, 90, 200)),
@@ -185,6 +225,7 @@ class CalibrationView(QtWidgets.QWidget):
 
     def clear(self) -> None:
         self.points: dict[str, list[tuple[int, float, float]]] = {k: [] for k in self.series}
+        self.saturation: dict[int, float] = {}
         self._pending = True
         self.render()
 
@@ -208,6 +249,11 @@ class CalibrationView(QtWidgets.QWidget):
         self.points[kind].append((int(position), float(jitter_s) * PS, float(power)))
         self._pending = True
 
+    def set_saturation(self, position: int, share: float) -> None:
+        """The share (0 to 1) of the accepted frame's bins at the camera's full scale, for one position."""
+        self.saturation[int(position)] = float(share)
+        self._pending = True
+
     def count(self, kind: str = "accepted") -> int:
         """Points drawn for ``kind`` (what the plot shows, for tests and the summary)."""
         return len(self.series[kind][0].data)
@@ -221,6 +267,8 @@ class CalibrationView(QtWidgets.QWidget):
             x = np.array([p[0] for p in pts], dtype=float)
             jit_item.setData(x=x, y=np.array([p[1] for p in pts], dtype=float))
             pow_item.setData(x=x, y=np.array([p[2] for p in pts], dtype=float))
+        sat = sorted(self.saturation.items())
+        self.saturation_bars.setOpts(x=[p for p, _ in sat], height=[100 * v for _, v in sat], width=0.8)
         acc = sorted(self.points["accepted"])
         self.jitter_line.setData([p[0] for p in acc], [p[1] for p in acc])
         self.power_line.setData([p[0] for p in acc], [p[2] for p in acc])
@@ -229,53 +277,64 @@ class CalibrationView(QtWidgets.QWidget):
             jit = np.array([p[1] for p in acc])
             self.summary.setText(f"{len(acc)} positions accepted, {n_rej} frame{'' if n_rej == 1 else 's'} rejected "
                                  f"and retaken; "
-                                 f"jitter rms {np.sqrt(np.mean(jit ** 2)):.2f} ps")
+                                 f"jitter rms {np.sqrt(np.mean(jit ** 2)):.2f} ps"
+                                 + (f"; saturated bins up to {100 * max(self.saturation.values()):.3g} %"
+                                    if self.saturation and max(self.saturation.values()) > 0 else ""))
         else:
             self.summary.setText("no calibration data yet" if not n_rej else f"{n_rej} frames rejected")
         return True
 
 
 class ReconView(QtWidgets.QWidget):
-    """The reconstruction: filtered heatmap (max along w), depth map coloured by depth, confidence."""
+    """The reconstruction in the world frame, as seen from the wall (x right, y up, mm): the filtered heatmap
+    and the confidence, each as its maximum along the depth, and the depth map (mm from the wall), each
+    with its colour bar. The fitted grid's (u, v, w) frame is resampled (:mod:`ui.world_frame`)."""
+
+    PANELS = (("filtered", "filtered heatmap, max along depth", "inferno", "filtered heatmap (arb. units)"),
+              ("confidence", "confidence, max along depth", "CET-L4", "confidence (0 to 1)"),
+              ("depth", "depth map seen from the wall", "viridis", "depth from the wall (mm)"))
 
     def __init__(self, parent=None):
         super().__init__(parent)
         self.glw = pg.GraphicsLayoutWidget()
         self.items = {}
-        for (row, col), (name, title, cmap) in zip(((0, 0), (0, 2), (1, 0)), (
-                ("filtered", "filtered heatmap, max along w", "inferno"),
-                ("confidence", "confidence, max along w", "CET-L4"),
-                ("depth", "depth map, coloured by depth", "viridis")), strict=True):
-            plot = self.glw.addPlot(row=row, col=col, title=title)
+        self.plots = {}
+        self.bars = {}
+        for (row, col), (name, title, cmap, bar_label) in zip(((0, 0), (0, 1), (1, 0)), self.PANELS, strict=True):
+            plot = self.glw.addPlot(row=row, col=col)
+            plot.setTitle(title, size="9pt")
             plot.setAspectLocked(True)
-            plot.setLabel("bottom", "u", units="m")
-            plot.setLabel("left", "v", units="m")
+            world_axes(plot)
             plot.setMenuEnabled(False)
             item = pg.ImageItem(axisOrder="col-major")
             item.setColorMap(pg.colormap.get(cmap))
             plot.addItem(item)
-            self.items[name] = item
-        self.depth_bar = pg.ColorBarItem(colorMap=pg.colormap.get("viridis"), interactive=False, width=12,
-                                         label="depth from the wall (cm)")
-        self.depth_bar.setImageItem(self.items["depth"])
-        self.glw.addItem(self.depth_bar, row=1, col=1)
-        self.glw.addLabel("<b>max along w</b>: the brightest voxel of each column<br>"
-                          "facing away from the wall (w).<br><b>depth</b>: distance from the wall of<br>"
-                          "the most confident voxel; blank where<br>no voxel passes the threshold.",
-                          row=1, col=2, justify="left", color="#444", size="9pt")
+            bar = pg.ColorBarItem(colorMap=pg.colormap.get(cmap), interactive=False, width=12, label=bar_label)
+            bar.setImageItem(item, insert_in=plot)
+            self.items[name], self.plots[name], self.bars[name] = item, plot, bar
+        self.key = QtWidgets.QLabel(
+            "x, y: the world frame as seen from the wall (x to the right, y up), in mm. <b>max along depth</b>: "
+            "the brightest voxel on each line of sight from the wall. <b>depth</b>: distance from the wall of the "
+            "most confident voxel; blank where no voxel passes the threshold.")
+        self.key.setWordWrap(True)
+        self.key.setStyleSheet("color: #444;")
         self.summary = QtWidgets.QLabel("no reconstruction yet")
         self.summary.setWordWrap(True)
         lay = QtWidgets.QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addWidget(self.summary)
         lay.addWidget(self.glw, 1)
+        lay.addWidget(self.key)
         self.clear()
 
     def clear(self) -> None:
         self._pending_data = None
+        self.world = None
+        self.grid = None
         self.renders = 0
-        for item in self.items.values():
+        for name, item in self.items.items():
             item.clear()
+            self.plots[name].setRange(xRange=PLACEHOLDER_X_MM, yRange=PLACEHOLDER_Y_MM, padding=0)
         self.summary.setText("no reconstruction yet")
 
     def show_volume(self, grid, filtered: np.ndarray, confidence: np.ndarray, depth_map: np.ndarray,
@@ -287,24 +346,31 @@ class ReconView(QtWidgets.QWidget):
             return False
         grid, filtered, conf, depth, caption = self._pending_data
         self._pending_data = None
-        u, v = grid.axes[0], grid.axes[1]
-        du, dv = float(grid.voxel_size[0]), float(grid.voxel_size[1])
-        nu, nv = grid.shape[0], grid.shape[1]
-        rect = QtCore.QRectF(float(grid.origin @ u) - du / 2, float(grid.origin @ v) - dv / 2, nu * du, nv * dv)
-        fmax = np.max(filtered, axis=2)
-        cmax = np.max(conf, axis=2)
-        self.items["filtered"].setImage(fmax, levels=_finite_levels(fmax))
-        self.items["confidence"].setImage(cmax, levels=(0.0, max(1e-6, float(np.max(cmax)))))
-        depth_cm = np.asarray(depth, dtype=np.float64) * CM
-        levels = _finite_levels(depth_cm)
-        # no surface: transparent (NaN pixels are not drawn)
-        self.items["depth"].setImage(depth_cm.astype(np.float32), levels=levels)
-        self.depth_bar.setLevels(levels)
-        for item in self.items.values():
-            item.setRect(rect)
-        n_surface = int(np.count_nonzero(np.isfinite(depth_cm)))
-        depth_txt = (f"surface in {n_surface} columns, {levels[0]:.1f}–{levels[1]:.1f} cm from the wall"
+        world = world_views(grid, filtered, conf, depth)
+        self.world, self.grid = world, grid
+        rect = QtCore.QRectF(*world.raster.rect_mm())
+        fmax = world.filtered_max
+        cmax = world.confidence_max
+        depth_mm = world.depth_m * MM
+        levels = {"filtered": _finite_levels(fmax),
+                  "confidence": (0.0, max(1e-6, float(np.nanmax(cmax)) if np.isfinite(cmax).any() else 1.0)),
+                  "depth": _finite_levels(depth_mm)}
+        # NaN pixels (no line of sight through the grid, no surface) are not drawn
+        for name, image in (("filtered", fmax), ("confidence", cmax), ("depth", depth_mm)):
+            self.items[name].setImage(image.astype(np.float32), levels=levels[name])
+            self.items[name].setRect(rect)
+            self.bars[name].setLevels(levels[name])
+            self.plots[name].setRange(rect, padding=0.02)
+        n_surface = int(np.count_nonzero(np.isfinite(depth)))
+        lo, hi = _finite_levels(np.asarray(depth, dtype=np.float64) * MM)
+        depth_txt = (f"surface in {n_surface} columns, {lo:.0f}–{hi:.0f} mm from the wall"
                      if n_surface else "no surface above the confidence threshold yet")
-        self.summary.setText(f"{caption}; grid {nu}×{nv}×{grid.shape[2]}; {depth_txt}")
+        self.summary.setText(f"{caption}; grid {grid.shape[0]}×{grid.shape[1]}×{grid.shape[2]} voxels of "
+                             f"{float(np.max(grid.voxel_size)) * MM:.1f} mm; {depth_txt}")
         self.renders += 1
         return True
+
+    def plotted_point(self, name: str, ix: int, iy: int) -> tuple[float, float]:
+        """Where pixel (ix, iy) of the ``name`` image lies on the plot's axes (mm): the centre of the pixel."""
+        p = self.items[name].mapToParent(QtCore.QPointF(ix + 0.5, iy + 0.5))
+        return float(p.x()), float(p.y())
