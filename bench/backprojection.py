@@ -1,8 +1,8 @@
-"""Throughput of the backprojection kernels, against the issue-3 kernel and each kernel's load-only ceiling.
+"""Throughput of the backprojection kernels, against the earlier pixel-major kernel and each kernel's load-only ceiling.
 
 The kernels run on the same random images and grid, in the same process, taking turns:
 
-* **issue 3**: the kernel as the reconstruction issue left it (``bench/_kernel_issue3.py``), the baseline;
+* **pixel-major**: the kernel before the tiled and window kernels (``bench/_kernel_pixel_major.py``), the baseline;
 * **gather**: ``nlos_lab.reconstruct.kernel.backproject_tiles`` (time-major images, 16 × 16 tiles, 32-bit
   index gathers), the kernel for CPUs without AVX-512;
 * **gather-only**: the gather kernel's loops, tiles and loads with the arithmetic taken out: the per-voxel
@@ -55,7 +55,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _kernel_issue3 import run_baseline  # noqa: E402
+from _kernel_pixel_major import run_baseline  # noqa: E402
 from _report import machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import C_M_PER_S, default_setup, fit_time_window  # noqa: E402
@@ -145,7 +145,7 @@ class Problem:
         args = K.kernel_args(grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
                              s.time_start_s, s.time_bin_s)
         inv_c_dt = 1.0 / (C_M_PER_S * s.time_bin_s)
-        if kind == "issue 3":
+        if kind == "pixel-major":
             run_baseline(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.padded,
                          s.n_bins, s.time_start_s, s.time_bin_s, 1.0)
         elif kind in ("gather", "window"):
@@ -284,7 +284,7 @@ def main(argv=None) -> int:
 
     paper = Problem(60, 672, 512, args.side, 3e-3)
     up = paper.updates(paper.grid)
-    kinds = ["issue 3", "gather", "gather-only"] + (["window", "window load-only"] if window else [])
+    kinds = ["pixel-major", "gather", "gather-only"] + (["window", "window load-only"] if window else [])
     ceiling_of = {"gather": "gather-only", "gather-only": "gather-only", "window": "window load-only",
                   "window load-only": "window load-only"}
     # round robin (each repeat runs every kernel once), so that load from other work hits them alike
@@ -292,7 +292,7 @@ def main(argv=None) -> int:
     for kind, (wall, cpu, all_wall) in results.items():
         print(f"{kind:17s} {wall:.3f} s  {up / wall / 1e9:.2f} G/s  (cpu {cpu:.3f} s; runs "
               f"{', '.join(f'{w:.2f}' for w in all_wall)})", flush=True)
-    base = up / results["issue 3"][0]
+    base = up / results["pixel-major"][0]
     share = paper.share_in_window()
     shape = "×".join(map(str, paper.grid.shape))
     for kind, (wall, cpu, _) in results.items():
@@ -324,7 +324,7 @@ def main(argv=None) -> int:
     load_after = os.getloadavg()
     total = time.perf_counter() - t_start
     header = ["case", "kernel", "time s", "G updates", "G upd/s", "G upd per CPU-s", "of ceiling",
-              "× issue 3", "paths in window", "how"]
+              "× pixel-major", "paths in window", "how"]
     table = markdown_table(header, rows)
     print(table)
     if args.no_write:
@@ -339,7 +339,7 @@ def main(argv=None) -> int:
         "",
         "Random images, random sub-bin jitter, α = 1, the bench geometry of `default_setup`; times are medians "
         f"of {args.repeats} runs after a warm-up run, the kernels taking turns (the 162³ rows: {reps} "
-        "run(s)). *issue 3*: the kernel the reconstruction issue left (pixel-major images, 8 × 8 tiles); "
+        "run(s)). *pixel-major*: the kernel before the tiled and window kernels (pixel-major images, 8 × 8 tiles); "
         "*gather*: `kernel.backproject_tiles`, the kernel of CPUs without AVX-512; *gather-only*: its loops and "
         "loads without its arithmetic; *window*: `window_kernel`, what runs on this machine (16-voxel groups, "
         "a 32-bin window per pixel row looked up in registers); *window load-only*: its loops and loads with "

@@ -23,7 +23,7 @@ EVENT_DTYPE = np.dtype([
 
 
 LAYOUTS = ("product", "paired")
-"""Scan layouts (issue 8): the streak product (every pixel for every laser position) or paired measurements."""
+"""Scan layouts: the streak product (every pixel for every laser position) or paired measurements."""
 
 
 @dataclass(frozen=True)
@@ -78,13 +78,13 @@ class Scan:
     protocol: str = ""
     created: str = ""
     software_version: str = ""
-    # issue 8 (paired captures): "product" = every pixel for every laser position, images (N, P, T);
+    # paired captures: "product" = every pixel for every laser position, images (N, P, T);
     # "paired" = measurement i is (laser spot L_i, sensor spot setup.wall_pixels[i]), images (N, 1, T)
     layout: str = "product"
 
     def __post_init__(self):
         n, p, t = self.setup.n_positions, self.setup.n_pixels, self.setup.n_bins
-        # --- issue 8: paired layout ---
+        # --- paired layout ---
         if self.layout not in LAYOUTS:
             raise MalformedItemError(f"scan layout {self.layout!r} is unknown; allowed: {', '.join(LAYOUTS)}")
         if self.layout == "paired":
@@ -92,7 +92,7 @@ class Scan:
                 raise MalformedItemError(
                     f"a paired scan needs one sensor spot per laser spot, got {n} laser spots and {p} sensor spots")
             p = 1
-        # --- end issue 8 ---
+        # --- end of the paired layout ---
         if self.images.shape != (n, p, t):
             raise MalformedItemError(
                 f"images have shape {self.images.shape}, the geometry needs (N={n}, P={p}, T={t})")
@@ -106,7 +106,7 @@ class Scan:
 
     @property
     def is_paired(self) -> bool:
-        """True for a paired capture (issue 8): one sensor spot per laser spot, images (N, 1, T)."""
+        """True for a paired capture: one sensor spot per laser spot, images (N, 1, T)."""
         return self.layout == "paired"
 
     def usable_pixels(self) -> np.ndarray:

@@ -42,7 +42,7 @@ _UNITS = {
     "/geometry/laser_origin": "m",
     "/geometry/camera_origin": "m",
     "/geometry/wall_pixels": "m",
-    "/geometry/sensor_spots": "m",      # issue 8: paired layout
+    "/geometry/sensor_spots": "m",      # paired layout
     "/geometry/laser_spots": "m",
     "/streak/images": "counts",
     "/streak/time_start": "s",
@@ -62,7 +62,7 @@ _REQUIRED = (
 
 
 def _check_layout(layout: str, setup: Setup) -> str:
-    """Issue 8: the layout is "product" or "paired"; a paired setup has one sensor spot per laser spot."""
+    """The layout is "product" or "paired"; a paired setup has one sensor spot per laser spot."""
     if layout not in LAYOUTS:
         raise ScanFileError(f"scan layout {layout!r} is unknown; allowed: {', '.join(LAYOUTS)}")
     if layout == "paired" and setup.n_pixels != setup.n_positions:
@@ -96,7 +96,7 @@ class ScanWriter:
                swmr: bool = True, overwrite: bool = False, attrs: dict | None = None,
                layout: str = "product") -> ScanWriter:
         path = Path(path)
-        _check_layout(layout, setup)      # issue 8
+        _check_layout(layout, setup)
         # a scan recorded into a file its own reader would refuse would be lost: refused before the file exists
         L.check_setup(ScanFileError, setup, origin=f"cannot write scan file {path}")
         if path.exists() and not overwrite:
@@ -108,7 +108,7 @@ class ScanWriter:
             _release(lock, path)
             raise ScanFileError(f"cannot create scan file {path}: {err}") from err
         n, p, t = setup.n_positions, setup.n_pixels, setup.n_bins
-        # issue 8: a paired scan stores its sensor spots as /geometry/sensor_spots (no wall_pixels, so a reader
+        # a paired scan stores its sensor spots as /geometry/sensor_spots (no wall_pixels, so a reader
         # that does not know the layout refuses the file instead of misreading it) and images (N, 1, T)
         paired = layout == "paired"
         if paired:
@@ -136,7 +136,7 @@ class ScanWriter:
         st.create_dataset("acquired", data=np.zeros(n, dtype=bool))
         st.attrs["fwhm_s"] = float(setup.fwhm_s)
         if paired:
-            st.attrs["layout"] = "paired"      # issue 8; absent means "product"
+            st.attrs["layout"] = "paired"      # absent means "product"
         if time_axis_s is not None:
             st.create_dataset("time_axis", data=np.asarray(time_axis_s, dtype=np.float64)).attrs["units"] = "s"
         cal = h5.create_group("calibration")
@@ -511,7 +511,7 @@ def read_scan(path, *, swmr: bool = False) -> Scan:
 
 
 def _read_scan(h5, path) -> Scan:
-    # issue 8: /streak attr layout = "paired" stores the sensor spots as /geometry/sensor_spots (N, 3)
+    # /streak attr layout = "paired" stores the sensor spots as /geometry/sensor_spots (N, 3)
     streak = h5["/streak"] if "/streak" in h5 else None
     layout = H.attr_text(streak.attrs, "layout", "product") if streak is not None else "product"
     if layout not in LAYOUTS:

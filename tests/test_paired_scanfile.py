@@ -1,4 +1,4 @@
-"""The scan file's paired layout (issue 8): one sensor spot per laser spot, images (N, 1, T)."""
+"""The scan file's paired layout: one sensor spot per laser spot, images (N, 1, T)."""
 
 import h5py
 import numpy as np

@@ -1,4 +1,4 @@
-"""The pieces issue 4 added for speed, each against the plain definition it must reproduce.
+"""The pieces the fast kernels add for speed, each against the plain definition it must reproduce.
 
 * the time-major image layout the kernel reads (both ways of building it, same values, zero padding);
 * :class:`PreparedScan` (measurements corrected and grouped once) against :class:`Backprojector` and the

@@ -127,7 +127,7 @@ def backproject_scan(scan, grid: VoxelGrid, *, pixel_factor: int = 1, time_facto
                      alpha: float = 1.0, chunk: int | None = None, progress=None) -> Backprojector:
     """Batch backprojection of every acquired position of ``scan`` (calibration-spot pixels skipped)."""
     if getattr(scan, "is_paired", False):
-        # issue 8: paired captures (one laser spot and one sensor spot per measurement) have their own kernel;
+        # paired captures (one laser spot and one sensor spot per measurement) have their own kernel;
         # pixel downsampling does not apply to them, time downsampling does
         from nlos_lab.reconstruct.paired import PairedBackprojector
 

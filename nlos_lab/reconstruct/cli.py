@@ -187,10 +187,15 @@ def run(args) -> int:
     depth = recon.depth_map
     n_cols = int((depth == depth).sum())
     rate = t["updates"] / t["backprojection_s"] / 1e9 if t["backprojection_s"] > 0 else float("nan")
-    print(f"reconstructed {args.scan} with preset {params.preset}: grid {recon.grid.shape} of "
+    method = recon.parameters.get("method", params.method)
+    print(f"reconstructed {args.scan} with preset {params.preset}, method {method}: grid {recon.grid.shape} of "
           f"{params.voxel_size_m * 1e3:.2f} mm voxels")
-    print(f"  backprojection {t['backprojection_s']:.2f} s ({t['updates'] / 1e9:.2f} G updates, {rate:.2f} G/s, "
-          f"{recon.parameters.get('kernel', '?')} kernel), total {t['total_s']:.2f} s")
+    if method == "fk":      # the fine pass is a Fourier-domain migration: no voxel x measurement updates to count
+        print(f"  f-k migration {t['backprojection_s']:.2f} s (fine pass), "
+              f"total {t['total_s']:.2f} s")
+    else:
+        print(f"  backprojection {t['backprojection_s']:.2f} s ({t['updates'] / 1e9:.2f} G updates, {rate:.2f} G/s, "
+              f"{recon.parameters.get('kernel', '?')} kernel), total {t['total_s']:.2f} s")
     if n_cols:
         print(f"  surface: {len(recon.points)} points, {n_cols} columns, depth "
               f"{float(depth[depth == depth].min()) * 100:.1f}–{float(depth[depth == depth].max()) * 100:.1f} cm "

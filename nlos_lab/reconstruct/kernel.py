@@ -39,7 +39,7 @@ speed is set by how many cache lines the gathered lanes touch. The kernel reads 
 pixels, whose paths differ by about a bin, so their loads often share cache lines, and bin k + 1 is one
 row further. Indices are 32-bit and read through :func:`load_at` (no negative-index wrap-around test, so
 LLVM emits 32-bit-index ``vgatherdps`` instead of 64-bit-index gathers with a fix-up per lane). The
-arithmetic is the same, in the same order, as the pixel-major kernel of issue 3: results are
+arithmetic is the same, in the same order, as the earlier pixel-major kernel (bench/_kernel_pixel_major.py): results are
 bit-identical to it. ``bench/backprojection.py`` measures the kernel against a gather-only kernel with
 the same loads and no arithmetic (the practical ceiling).
 """

@@ -79,7 +79,7 @@ MIN_CHUNK = 2048
 @intrinsic
 def _load(typingctx, arr, idx):
     """``arr[idx]`` for a contiguous 1-D array and an index known to be >= 0: no wrap-around test for negative
-    indices, so LLVM can vectorise the loads as 32-bit-index gathers (issue 4's kernel.py has the same helper
+    indices, so LLVM can vectorise the loads as 32-bit-index gathers (kernel.py's streak kernels have the same helper
     as ``load_at``; kept separate so this module does not depend on that work in progress)."""
     if not isinstance(arr, types.Array) or arr.ndim != 1 or not isinstance(idx, types.Integer):
         return None

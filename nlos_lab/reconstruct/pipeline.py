@@ -130,7 +130,7 @@ def check_memory(scan, grid: VoxelGrid, params: ReconParams, label: str, *, pixe
                  chunk: int | None, adaptive: bool = False, kept_voxels: int = 0) -> None:
     """Refuse (MemoryBudgetError) a pass whose estimated peak memory exceeds the budget (memory.py)."""
     if getattr(scan, "is_paired", False):
-        return      # paired captures (issue 8) have their own data layout; the voxel limit still applies
+        return      # paired captures have their own data layout; the voxel limit still applies
     n_positions = int(np.count_nonzero(np.asarray(scan.acquired, dtype=bool)))
     est = pass_estimate(grid.n_voxels, n_positions=n_positions, n_pixels=int(np.count_nonzero(scan.usable_pixels())),
                         n_bins=scan.setup.n_bins, pixel_factor=pixel_factor, time_factor=time_factor, chunk=chunk,
@@ -199,7 +199,7 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         check_box_reach(setup, grid, scan.jitter_s[positions])
     else:
         t0 = time.perf_counter()
-        # issue 8: captures imported from y-tal may span a wider relay wall: the search cube covers it
+        # captures imported from y-tal may span a wider relay wall: the search cube covers it
         from nlos_lab.reconstruct.paired import coarse_search_extent
         search_size_m, coarse_voxel_m = coarse_search_extent(setup, params.coarse_voxel_m)
         search = search_grid(setup, coarse_voxel_m, jitter_s=scan.jitter_s[positions], size_m=search_size_m)

@@ -1,4 +1,4 @@
-"""The backprojection kernel as issue 3 left it (pixel-major images, 8 × 8 tiles, numba indexing).
+"""The backprojection kernel before the tiled and window kernels (pixel-major images, 8 × 8 tiles, numba indexing).
 
 Kept only as the baseline of ``bench/backprojection.py``, which times it in the same run as the current
 kernel (``nlos_lab.reconstruct.kernel``). Not used by the package.
