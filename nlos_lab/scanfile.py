@@ -99,6 +99,7 @@ class ScanWriter:
         _check_layout(layout, setup)
         # a scan recorded into a file its own reader would refuse would be lost: refused before the file exists
         L.check_setup(ScanFileError, setup, origin=f"cannot write scan file {path}")
+        _check_ground_truth_positions(ground_truth, setup.n_positions, path)
         if path.exists() and not overwrite:
             raise ScanFileError(f"{path} already exists; refusing to overwrite a scan (remove it or pick --out)")
         lock = _writer_lock(path)
@@ -455,6 +456,17 @@ def _read_spot(cal_attrs, n_pixels: int) -> CalibrationSpot | None:
         raise MissingItemError("/calibration attribute spot_wall_point is missing (spot_pixel is set)")
     L.check_points(MalformedItemError, "/calibration attribute spot_wall_point", point)
     return CalibrationSpot(pixel, half, time_s, counts, tuple(float(x) for x in point))
+
+
+def _check_ground_truth_positions(truth: GroundTruth | None, n: int, path) -> None:
+    """The injected jitter and power are one value per position; a file with another count is refused by
+    the reader, so it is refused here, before the file exists."""
+    if truth is None:
+        return
+    for name, values in (("jitter", truth.jitter_s), ("power", truth.power)):
+        if values is not None and np.shape(values) != (n,):
+            raise ScanFileError(f"cannot write scan file {path}: the ground truth's {name} has shape "
+                                f"{np.shape(values)}, expected one value per position ({n},)")
 
 
 def _read_ground_truth(h5, n: int) -> GroundTruth | None:

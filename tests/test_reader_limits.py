@@ -330,3 +330,21 @@ def test_kernel_guard_in_a_child_process_survives_every_kernel(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "accepted" not in proc.stdout and proc.stdout.count("refused") >= 2
+
+
+def test_writer_refuses_ground_truth_whose_per_position_values_do_not_match_the_positions(tmp_path):
+    """A scan cut to fewer positions but keeping the simulation's 60 injected jitter values would be written
+    and then refused by its own reader; the writer refuses it first and leaves no file."""
+    from dataclasses import replace
+
+    from nlos_lab.errors import ScanFileError
+    from nlos_lab.scenes import make_scene
+
+    scan = simulate_scan(make_scene("point"), setup=default_setup(n_positions=4, n_pixels=16), seed=1)
+    assert scan.ground_truth is not None and scan.ground_truth.jitter_s is not None
+    cut = replace(scan, setup=scan.setup.subset(positions=[0, 1]), images=scan.images[:2],
+                  acquired=scan.acquired[:2], jitter_s=scan.jitter_s[:2], power=scan.power[:2])
+    out = tmp_path / "cut.h5"
+    with pytest.raises(ScanFileError, match=r"ground truth's jitter has shape \(4,\)"):
+        write_scan(out, cut)
+    assert not out.exists()

@@ -83,7 +83,10 @@ def confocal_board_scan():
     setup = Setup([0.1, 0.0, 0.6], [-0.1, 0.0, 0.6], spots, spots, [0.0, 0.0, 1.0], TimeWindow(0.0, bin_s, 1),
                   fwhm_s=30e-12)
     scene = board((-0.2, 0.0, 0.75), 0.40, 0.30, 30.0, 0.004)
-    paths = np.array([setup.path_lengths(p).diagonal() for p in scene.points[::50]])
+    # measurement n's path through s is r1_n + |L_n − s| + |s − S_n| + r4_n (not the (N, P) product of pairs)
+    pts = scene.points[::50]
+    paths = (setup.r1()[None, :] + np.linalg.norm(setup.laser_spots[None] - pts[:, None], axis=2)
+             + np.linalg.norm(setup.wall_pixels[None] - pts[:, None], axis=2) + setup.r4()[None, :])
     setup = setup.with_window(TimeWindow(float(paths.min()) / C_M_PER_S - 20 * bin_s, bin_s, 384))
     # 4096 one-measurement renders: each is tiny, so waking the thread pool for each costs more than it saves
     threads = numba.get_num_threads()
