@@ -63,6 +63,7 @@ from nlos_lab.reconstruct import kernel as K  # noqa: E402
 from nlos_lab.reconstruct import window_kernel as W  # noqa: E402
 from nlos_lab.reconstruct.grid import VoxelGrid  # noqa: E402
 from nlos_lab.reconstruct.kernel import all_tiles, load_at, tile_terms  # noqa: E402
+from nlos_lab.reconstruct.kernel_front import run_kernel  # noqa: E402
 from nlos_lab.reconstruct.simd import avx512_available  # noqa: E402
 
 SECTION = "Backprojection kernel (bench/backprojection.py)"
@@ -149,9 +150,9 @@ class Problem:
             run_baseline(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4, self.padded,
                          s.n_bins, s.time_start_s, s.time_bin_s, 1.0)
         elif kind in ("gather", "window"):
-            K.run_kernel(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
-                         self.windows if kind == "window" else self.time_major, s.n_bins, s.time_start_s,
-                         s.time_bin_s, 1.0, layout="window" if kind == "window" else "time-major", kernel=kind)
+            run_kernel(heat, grid, s.laser_spots, s.r1(), self.jitter_s, self.pixels, self.r4,
+                       self.windows if kind == "window" else self.time_major, s.n_bins, s.time_start_s,
+                       s.time_bin_s, 1.0, layout="window" if kind == "window" else "time-major", kernel=kind)
         elif kind == "gather-only":
             gather_only_tiles(heat, *args, self.time_major, K.time_major_stride(s.n_pixels), s.n_bins,
                               inv_c_dt, 1.0, all_tiles(grid.shape), K.TILE_U, K.TILE_V)

@@ -6,7 +6,7 @@ presets fast, balanced × voxel sizes 4, 5, 6 mm = 12 tasks, each the whole ``nl
 
 * *one process*: :func:`nlos_lab.sweep.run_sequential` (numba on all cores, one task after another);
 * *LocalCluster*: ``nlos-lab sweep``'s own cluster (workers × numba threads = the cores) and
-  :func:`nlos_lab.cli_sweep.run_on_client`.
+  :func:`nlos_lab.app.cli_sweep.run_on_client`.
 
 Both after one untimed warm-up round (numba kernels loaded in every process); each timed round writes into
 a fresh folder so nothing is skipped. Reports the median wall time of ``--repeats`` rounds, the ratio, the
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import distributed
 
-    from nlos_lab.cli_sweep import cluster_shape, run_on_client, start_local_cluster
+    from nlos_lab.app.cli_sweep import cluster_shape, run_on_client, start_local_cluster
 
     work = Path(tempfile.mkdtemp(prefix="nlos-sweep-bench-"))
     scans = []

@@ -32,9 +32,13 @@ import math
 import numba as nb
 import numpy as np
 
+from nlos_lab import jit_cache
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
 from nlos_lab.scenes import Scene
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 SUBSAMPLES = 4
 RESPONSE_HALF_WIDTH_SIGMAS = 6.0

@@ -8,8 +8,12 @@ directory (``NUMBA_CACHE_DIR``, whose invalidation is then theirs), the package 
 ``$XDG_CACHE_HOME/nlos-lab/numba/<hash of every .py file of nlos_lab>`` (``~/.cache`` without XDG): any change
 of the sources starts a fresh cache (one recompilation, tens of seconds), and an unchanged install reuses
 its compiled kernels across runs. Caches of older source versions are removed, keeping the
-:data:`KEEP` most recently used. The directory is passed as ``NUMBA_CACHE_DIR`` when numba is not imported
-yet (so child processes use it too), else set in numba's configuration.
+:data:`KEEP` most recently used. The directory is set in numba's configuration when numba is already
+imported, and passed as ``NUMBA_CACHE_DIR`` (so child processes use it too).
+
+Nothing happens on ``import nlos_lab``: each module that defines ``cache=True`` kernels calls
+:func:`configure` at its top, before defining them. The first call in a process does the work (hashing
+the sources, pruning); later calls return the same answer at once.
 """
 
 from __future__ import annotations
@@ -36,9 +40,20 @@ def cache_base() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "nlos-lab" / "numba"
 
 
+_UNSET = object()
+_configured: object = _UNSET
+
+
 def configure() -> Path | None:
     """Point numba's cache at this source version's directory; None if the user set NUMBA_CACHE_DIR or the
-    directory cannot be made (numba then uses its default places)."""
+    directory cannot be made (numba then uses its default places). Computed once per process."""
+    global _configured
+    if _configured is _UNSET:
+        _configured = _configure()
+    return _configured
+
+
+def _configure() -> Path | None:
     if os.environ.get("NUMBA_CACHE_DIR"):
         return None
     path = cache_base() / sources_key(Path(__file__).resolve().parent)
@@ -47,12 +62,11 @@ def configure() -> Path | None:
         os.utime(path)                       # marks it most recently used
     except OSError:
         return None
+    os.environ["NUMBA_CACHE_DIR"] = str(path)    # child processes, and numba if it is imported later
     if "numba" in sys.modules:               # numba read its configuration already
         from numba.core import config
 
         config.CACHE_DIR = str(path)
-    else:                                    # numba reads it when first imported (not importing it here)
-        os.environ["NUMBA_CACHE_DIR"] = str(path)
     _prune(path.parent)
     return path
 

@@ -22,7 +22,7 @@ A task never raises: it returns its summary row (status ``done``, ``skipped``, `
 with a one-line reason), so one bad scan never stops the batch. Where the scan holds ground truth the row
 carries the accuracy (Chamfer distance, outlier fraction; ``reconstruct/accuracy.py``).
 
-Nothing here knows about Dask: ``nlos_lab/cli_sweep.py`` (the composition root) runs the tasks on a
+Nothing here knows about Dask: ``nlos_lab/app/cli_sweep.py`` (the composition root) runs the tasks on a
 cluster; :func:`run_sequential` runs them one after another in this process (benchmarks, the baseline).
 """
 

@@ -149,11 +149,38 @@ def test_an_invalid_protocol_file_is_shown_in_the_window_without_a_traceback(qtb
     no_traceback(window)
 
 
+def nominal_bench_file(path, n_pixels=672, n_bins=512):
+    """A bench description of the paper's nominal bench (what a real session must now be given explicitly)."""
+    from nlos_lab.benchfile import write_bench_description
+    from nlos_lab.geometry import default_setup
+    from nlos_lab.noise import default_calibration_spot
+
+    setup = default_setup(n_pixels=n_pixels, n_bins=n_bins)
+    return write_bench_description(path, setup, setup.time_start_s, default_calibration_spot(setup, counts=1.0))
+
+
+def test_a_real_bench_without_a_geometry_source_is_refused(qtbot, window, tmp_path):
+    """Real devices cannot tell where their wall pixels are: connecting them without a bench description or
+    scan file is refused up front (nothing is opened) instead of assuming the paper's nominal bench."""
+    d = window.devices
+    d.real_radio.setChecked(True)
+    d.galvo_port.setText(str(tmp_path / "no-such-port"))
+    d.camera_addr.setText("1209:5c01")
+    d.connect_btn.click()
+    qtbot.waitUntil(window.banner.isVisible, timeout=WAIT_MS)
+    text = window.banner.plain_text()
+    assert "Connect failed" in text and "bench geometry file" in text and "nominal geometry is not assumed" in text
+    assert "no-such-port" not in text            # refused before any device was tried
+    assert not window.session.is_connected and d.connect_btn.isEnabled()
+    no_traceback(window)
+
+
 def test_a_missing_device_is_shown_in_the_window(qtbot, window, tmp_path):
     d = window.devices
     d.real_radio.setChecked(True)
     d.galvo_port.setText(str(tmp_path / "no-such-port"))
     d.camera_addr.setText("1209:5c01")
+    d.geometry_file.setText(str(nominal_bench_file(tmp_path / "bench.toml")))
     d.connect_btn.click()
     qtbot.waitUntil(lambda: window.banner.isVisible() and not window.session.device_busy, timeout=WAIT_MS)
     text = window.banner.plain_text()

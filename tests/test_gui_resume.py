@@ -32,7 +32,7 @@ def connected(win):
 
 def partial_scan(path, scene: str, seed: int, stop_after: int):
     """A scan of ``scene`` with ``seed`` killed (aborted) after ``stop_after`` accepted positions."""
-    from sim_devices.bench import open_sim_bench
+    from nlos_lab.app.bench import open_sim_bench
 
     protocol = parse_protocol(PROTOCOL.format(scene=scene), origin="test")
     with open_sim_bench(scene, seed=seed) as bench:

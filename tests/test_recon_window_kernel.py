@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
 from nlos_lab.reconstruct import kernel as K
+from nlos_lab.reconstruct import kernel_front as F
 from nlos_lab.reconstruct import window_kernel as W
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.reference import reference_backprojection
@@ -37,7 +38,7 @@ def run(setup, grid, images, jitter, alpha=1.0, kernel="window", **kw):
     heat = np.zeros(grid.n_voxels)
     pixels = setup.wall_pixels
     r4 = np.linalg.norm(pixels - setup.camera_origin, axis=1)
-    n_plain = K.run_kernel(heat, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4,
+    n_plain = F.run_kernel(heat, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4,
                            K.time_major_images(images), setup.n_bins, setup.time_start_s, setup.time_bin_s, alpha,
                            layout="time-major", kernel=kernel, **kw)
     return heat.reshape(grid.shape), n_plain
@@ -131,11 +132,11 @@ def test_adding_to_an_existing_heatmap_continues_it_bit_for_bit():
     r4 = np.linalg.norm(pixels - setup.camera_origin, axis=1)
     tm = K.time_major_images(images)
     one = np.zeros(grid.n_voxels)
-    K.run_kernel(one, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4, tm, setup.n_bins,
+    F.run_kernel(one, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4, tm, setup.n_bins,
                  setup.time_start_s, setup.time_bin_s, 1.0, layout="time-major", kernel="window")
     two = np.zeros(grid.n_voxels)
     for sl in (slice(0, 2), slice(2, 5)):
-        K.run_kernel(two, grid, setup.laser_spots[sl], setup.r1()[sl], jitter[sl], pixels, r4, tm[sl],
+        F.run_kernel(two, grid, setup.laser_spots[sl], setup.r1()[sl], jitter[sl], pixels, r4, tm[sl],
                      setup.n_bins, setup.time_start_s, setup.time_bin_s, 1.0, layout="time-major", kernel="window")
     assert np.array_equal(one, two)
 
@@ -152,7 +153,7 @@ def test_images_in_any_layout_give_the_same_heatmap(given, kernel):
     heats = []
     for layout in ("time-major" if kernel == "gather" else "window", given):
         heat = np.zeros(grid.n_voxels)
-        K.run_kernel(heat, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4, made[layout](images),
+        F.run_kernel(heat, grid, setup.laser_spots, setup.r1(), jitter, pixels, r4, made[layout](images),
                      setup.n_bins, setup.time_start_s, setup.time_bin_s, 1.0, layout=layout, kernel=kernel)
         heats.append(heat)
     assert np.array_equal(heats[0], heats[1]) and heats[0].any()

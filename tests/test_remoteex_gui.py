@@ -7,7 +7,14 @@ from sim_devices.remoteex import SimRemoteEx
 from sim_devices.serve import start_galvo_servers
 
 
-def test_real_device_panel_connects_a_remoteex_camera(qtbot, window):
+def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):
+    from nlos_lab.benchfile import write_bench_description
+    from nlos_lab.geometry import default_setup
+    from nlos_lab.noise import default_calibration_spot
+
+    setup = default_setup(n_pixels=32, n_bins=64)
+    bench_file = write_bench_description(tmp_path / "bench.toml", setup, setup.time_start_s,
+                                         default_calibration_spot(setup, counts=1.0))
     pty, _tcp, stop_galvo = start_galvo_servers(SimGD2())
     sim = SimRemoteEx(width=32, height=64).start()
     try:
@@ -15,6 +22,7 @@ def test_real_device_panel_connects_a_remoteex_camera(qtbot, window):
         panel.real_radio.setChecked(True)
         panel.galvo_port.setText(pty)
         panel.camera_addr.setText(sim.address)
+        panel.geometry_file.setText(str(bench_file))
         errors = []
         window.session.error.connect(errors.append)
         with qtbot.waitSignal(window.session.connected, timeout=20000, raising=False) as blocker:

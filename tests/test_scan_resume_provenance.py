@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from drivers.gd2 import GD2Galvo
+from nlos_lab.app.bench import open_sim_bench
 from nlos_lab.cli import main
 from nlos_lab.errors import SequencerError
 from nlos_lab.geometry import default_setup
@@ -19,7 +20,6 @@ from nlos_lab.protocols import parse_protocol
 from nlos_lab.scanfile import open_scan_file, read_scan, write_scan
 from nlos_lab.sequencer import ScanRunner, read_resume_info
 from nlos_lab.simulate import simulate_scan
-from sim_devices.bench import open_sim_bench
 
 PROTOCOL = """
 name = "provenance"

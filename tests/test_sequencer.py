@@ -11,11 +11,11 @@ import h5py
 import numpy as np
 import pytest
 
+from nlos_lab.app.bench import open_sim_bench
 from nlos_lab.calibration import measure_spot
 from nlos_lab.protocols import parse_protocol
 from nlos_lab.scanfile import read_scan
 from nlos_lab.sequencer import ScanRunner, dry_run
-from sim_devices.bench import open_sim_bench
 
 PROTOCOL = """
 name = "hil"

@@ -73,7 +73,7 @@ def cluster():
     """A real LocalCluster of 2 worker processes (1 numba thread each), 1 GB of memory per worker."""
     import distributed
 
-    from nlos_lab.cli_sweep import start_local_cluster
+    from nlos_lab.app.cli_sweep import start_local_cluster
 
     cl = start_local_cluster(2, 1, memory_limit=10**9)
     client = distributed.Client(cl)
@@ -216,7 +216,7 @@ def test_corrupt_scan_is_reported_and_the_rest_complete(cluster, scans, tmp_path
 def test_killed_worker_task_is_rescheduled_with_identical_result(cluster, scans, tmp_path):
     """SIGKILL of the worker process running a task mid-way: Dask runs it again on a live worker and the
     reconstruction still equals the one `nlos-lab reconstruct` makes."""
-    from nlos_lab.cli_sweep import run_on_client
+    from nlos_lab.app.cli_sweep import run_on_client
 
     _, client = cluster
     tasks = make_tasks([scans / "patch.h5"], tmp_path / "out", presets="balanced", voxel_sizes="0.0025")
@@ -307,7 +307,7 @@ def test_sweep_through_a_separately_started_scheduler_and_worker(external_cluste
 
 def test_unreachable_scheduler_is_one_clear_line(scans, tmp_path, monkeypatch, capsys):
     """--scheduler at an address where nothing listens: exit status 2 and one line naming the address."""
-    from nlos_lab import cli_sweep
+    from nlos_lab.app import cli_sweep
 
     monkeypatch.setattr(cli_sweep, "CONNECT_TIMEOUT_S", 2)
     argv = ["sweep", str(scans / "point.h5"), "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"]

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab import cli_convert
+from nlos_lab.app import cli_convert
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
 from nlos_lab.reconstruct import cli as reconstruct_cli
 from nlos_lab.reconstruct import preset, reconstruct

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab import cli_convert
+from nlos_lab.app import cli_convert
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup
 from nlos_lab.reconstruct.synthetic import point_scan
 from nlos_lab.scan import Scan

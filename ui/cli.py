@@ -1,4 +1,4 @@
-"""``nlos-lab gui [--sim]``: the command-line entry of the bench window (wired into nlos_lab/cli.py)."""
+"""``nlos-lab gui [--sim]``: the command-line entry of the bench window (wired into nlos_lab/app/cli.py)."""
 
 from __future__ import annotations
 

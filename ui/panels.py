@@ -37,7 +37,7 @@ class StatusLight(QtWidgets.QLabel):
 
 class DevicesPanel(QtWidgets.QWidget):
     connect_sim = QtCore.Signal(str, int, bool)     # scene, seed, realistic timing
-    connect_real = QtCore.Signal(str, str, str)     # galvo port, camera VID:PID[:SERIAL], geometry scan file
+    connect_real = QtCore.Signal(str, str, str)     # galvo port, camera VID:PID[:SERIAL], geometry file
     disconnect_requested = QtCore.Signal()
     refresh_requested = QtCore.Signal()
 
@@ -57,9 +57,10 @@ class DevicesPanel(QtWidgets.QWidget):
         self.camera_addr = QtWidgets.QLineEdit()
         self.camera_addr.setPlaceholderText("VID:PID[:SERIAL] (1209:5c01) or remoteex://HOST[:PORT]")
         self.geometry_file = QtWidgets.QLineEdit()
-        self.geometry_file.setPlaceholderText("optional: a scan file of this bench")
-        self.geometry_file.setToolTip("bench geometry (origins, wall pixels, calibration spot) from an earlier "
-                                      "scan file; without one the paper's nominal bench is assumed")
+        self.geometry_file.setPlaceholderText("bench description (.toml) or a scan file of this bench")
+        self.geometry_file.setToolTip("bench geometry (origins, wall pixels, calibration spot, time origin) from a "
+                                      "bench description (nlos-lab sim-devices --write-bench writes one) or an "
+                                      "earlier scan file of this bench; required for real devices")
         form = QtWidgets.QFormLayout()
         form.addRow(self.sim_radio)
         form.addRow("scene", self.scene)

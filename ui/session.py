@@ -22,7 +22,7 @@ from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 
-from nlos_lab.errors import DeviceError, InvalidParameterError, ProtocolFileError, ScanFileError, SequencerError
+from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
 from nlos_lab.protocols import Protocol
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
 from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, dry_run
@@ -167,9 +167,10 @@ class BenchSession(QObject):
             return False
 
         def work():
-            from sim_devices.bench import open_sim_bench
+            from nlos_lab.app.bench import open_bench
 
-            self._open_sim(open_sim_bench(scene, seed=seed, realistic_timing=realistic_timing), scene, seed)
+            self._open_sim(open_bench(sim=True, scene=scene, seed=seed, realistic_timing=realistic_timing), scene,
+                           seed)
 
         return self._device_task("Connect failed", work)
 
@@ -178,7 +179,7 @@ class BenchSession(QObject):
         ``nlos-lab scan --resume FILE --sim`` does) and open the real drivers on it."""
 
         def work():
-            from nlos_lab.scripting import open_sim_bench_to_resume
+            from nlos_lab.app.scripting import open_sim_bench_to_resume
             from nlos_lab.sequencer import read_resume_info
 
             settings = read_resume_info(scan_path).sim_settings()
@@ -199,57 +200,46 @@ class BenchSession(QObject):
             raise
         self._set_bench(bench, info, seed)
 
-    def connect_real(self, galvo_port: str, camera_address: str, geometry_scan: str = "") -> bool:
+    def connect_real(self, galvo_port: str, camera_address: str, geometry_source: str = "") -> bool:
         """Open the GD-2 on ``galvo_port`` and the SC-1 at ``camera_address`` ("VID:PID[:SERIAL]").
 
         The bench geometry (origins, wall pixels, calibration spot, time origin) comes from
-        ``geometry_scan``, an earlier scan file of this bench; without one the paper's nominal bench is
-        assumed and the devices panel says so. With ``$NLOS_SC1_SIM=HOST:PORT`` set, the camera is the one
-        served by ``nlos-lab sim-devices`` (as for the other commands).
+        ``geometry_source``: a bench description (``.toml``, as ``nlos-lab scan --bench`` takes) or an
+        earlier scan file of this bench. Without one the connection is refused: the devices cannot tell
+        where the wall pixels are, and the paper's nominal bench would put a real scene in the wrong place.
+        With ``$NLOS_SC1_SIM=HOST:PORT`` set, the camera is the one served by ``nlos-lab sim-devices`` (as
+        for the other commands).
         """
         galvo_port, camera_address = galvo_port.strip(), camera_address.strip()
-        if not galvo_port or not camera_address:
-            missing = " and ".join(n for n, v in (("the galvo port", galvo_port), ("the camera VID:PID",
-                                                                                    camera_address)) if not v)
-            self.error.emit(describe_error(InvalidParameterError(f"a real bench needs {missing}"),
+        geometry_source = geometry_source.strip()
+        missing = [n for n, v in (("the galvo port", galvo_port), ("the camera VID:PID", camera_address),
+                                  ("a bench geometry file (a bench description .toml or an earlier scan file of "
+                                   "this bench; the paper's nominal geometry is not assumed for real devices)",
+                                   geometry_source)) if not v]
+        if missing:
+            self.error.emit(describe_error(InvalidParameterError(f"a real bench needs {' and '.join(missing)}"),
                                            "Connect failed"))
             return False
 
         def work():
-            from drivers.cameras import camera_from_address
-            from drivers.gd2 import GD2Galvo
-            from nlos_lab.geometry import default_setup
-            from nlos_lab.noise import default_calibration_spot
-            from sim_devices.usb_bridge import ENV_VAR, backend_from_env
+            from nlos_lab.app.bench import open_bench
+            from sim_devices.usb_bridge import ENV_VAR
 
-            galvo = GD2Galvo(galvo_port)
-            backend = backend_from_env()       # $NLOS_SC1_SIM: a camera served by `nlos-lab sim-devices`
-            camera = camera_from_address(camera_address, backend=backend)
-            notes = [f"camera reached through {ENV_VAR}={os.environ[ENV_VAR]}"] if backend is not None else []
+            as_toml = geometry_source.lower().endswith(".toml")
+            bench = open_bench(galvo=galvo_port, camera=camera_address,
+                               bench_file=geometry_source if as_toml else None,
+                               geometry_scan=None if as_toml else geometry_source)
+            notes = [f"bench geometry from {geometry_source}"]
+            if os.environ.get(ENV_VAR):
+                notes.insert(0, f"camera reached through {ENV_VAR}={os.environ[ENV_VAR]}")
             try:
-                galvo.open()
-                camera.open()
-                if geometry_scan:
-                    geometry, spot, origin = _geometry_from_scan(geometry_scan)
-                    notes.append(f"bench geometry from {geometry_scan}")
-                else:
-                    geometry = default_setup(n_pixels=camera.n_pixels, n_bins=camera.n_bins)
-                    spot = default_calibration_spot(geometry, counts=1.0)
-                    origin = geometry.time_start_s
-                    notes.append("no bench geometry file given: using the paper's nominal bench geometry")
-                bench = Bench(galvo, camera, geometry, origin, spot)
-                if backend is not None:
-                    bench.close_hooks.append(backend.close)
-                info = DeviceInfo("real", galvo_port, _identity_text(galvo), camera_address,
+                bench.galvo.open()
+                bench.camera.open()
+                camera = bench.camera
+                info = DeviceInfo("real", galvo_port, _identity_text(bench.galvo), camera_address,
                                   _identity_text(camera), camera.n_pixels, camera.n_bins, notes=tuple(notes))
             except BaseException:
-                for dev in (galvo, camera):
-                    try:
-                        dev.close()
-                    except DeviceError:
-                        pass
-                if backend is not None:
-                    backend.close()
+                bench.close()
                 raise
             self._set_bench(bench, info, 0)
 
@@ -415,19 +405,3 @@ class BenchSession(QObject):
         if self.bench is not None:
             bench, self.bench = self.bench, None
             bench.close()
-
-
-def _geometry_from_scan(path: str):
-    """Geometry, calibration spot and time origin of the bench that recorded the scan file ``path``."""
-    from nlos_lab.protocols import parse_protocol
-    from nlos_lab.scanfile import read_scan
-
-    scan = read_scan(path)
-    if scan.calibration_spot is None:
-        raise ScanFileError(f"{path} holds no calibration spot; pick a scan recorded on this bench")
-    delay = 0.0
-    try:  # the trigger delay the file was recorded with (files written by `nlos-lab simulate` store none)
-        delay = parse_protocol(scan.protocol, origin=f"{path} (stored protocol)").camera.trigger_delay_s
-    except ProtocolFileError:
-        pass
-    return scan.setup, scan.calibration_spot, scan.setup.time_start_s - delay

@@ -20,7 +20,8 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import kernel_layout, layout_images, run_kernel, selected_kernel
+from nlos_lab.reconstruct.kernel import kernel_layout, selected_kernel
+from nlos_lab.reconstruct.kernel_front import layout_images, run_kernel
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_factor,
@@ -29,6 +30,7 @@ from nlos_lab.reconstruct.measurements import (
     downsample_time,
     pixel_groups,
 )
+from nlos_lab.reconstruct.scan_chunks import add_scan_in_chunks
 
 
 class Backprojector:
@@ -108,19 +110,6 @@ class Backprojector:
     def add_scan(self, scan, *, chunk: int | None = None, progress=None) -> None:
         """Backproject every acquired position of ``scan`` not added yet."""
         add_scan_in_chunks(self, scan, chunk=chunk, progress=progress)
-
-
-def add_scan_in_chunks(bp, scan, *, chunk: int | None, progress=None, min_chunk: int = 1) -> None:
-    """Add every acquired position of ``scan`` that ``bp`` (a streak or paired backprojector) lacks,
-    ``chunk`` (at least ``min_chunk``) positions per kernel call, all at once without ``chunk``."""
-    todo = [int(i) for i in np.flatnonzero(np.asarray(scan.acquired, dtype=bool)) if int(i) not in bp._added]
-    step = len(todo) if chunk is None else max(min_chunk, int(chunk))
-    done = len(bp.positions_added)
-    for start in range(0, len(todo), max(step, 1)):
-        idx = todo[start:start + step]
-        bp.add_positions(idx, [scan.corrected_image(i) for i in idx], [scan.jitter_s[i] for i in idx])
-        if progress is not None:
-            progress(len(bp.positions_added) - done, len(todo))
 
 
 def backproject_scan(scan, grid: VoxelGrid, *, pixel_factor: int = 1, time_factor: int = 1,

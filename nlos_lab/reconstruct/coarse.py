@@ -26,10 +26,14 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from nlos_lab import jit_cache
 from nlos_lab.errors import InvalidParameterError, ReconstructionError
 from nlos_lab.geometry import C_M_PER_S, Setup
 from nlos_lab.reconstruct.filters import normalised
 from nlos_lab.reconstruct.grid import VoxelGrid, check_voxel_size, wall_frame
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 SEARCH_SIZE_M = (0.40, 0.40, 0.40)
 MAX_DEPTH_FACTOR = 3.0      # the search volume reaches at most this many times its nominal depth

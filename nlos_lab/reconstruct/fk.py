@@ -50,11 +50,15 @@ import scipy.fft
 from scipy.ndimage import uniform_filter1d
 from scipy.spatial import cKDTree
 
+from nlos_lab import jit_cache
 from nlos_lab.errors import MemoryBudgetError, ReconstructionError
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
 from nlos_lab.reconstruct.kernel import load_at
 from nlos_lab.reconstruct.memory import budget_bytes, gb
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 GRID_TOLERANCE = 0.1
 """How far (fraction of the spot pitch) a spot may sit from its grid node, from the grid's plane, or a sensor

@@ -43,6 +43,7 @@ from llvmlite import ir
 from numba.core import types
 from numba.core.extending import intrinsic
 
+from nlos_lab import jit_cache
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
 from nlos_lab.reconstruct import paired_window
@@ -64,6 +65,9 @@ from nlos_lab.reconstruct.measurements import (
     downsample_time,
 )
 from nlos_lab.reconstruct.window_kernel import EXTRA, window_images, window_row
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 BLOCK = 256
 """Measurements per cache block of the kernel."""
@@ -370,7 +374,7 @@ class PairedBackprojector:
 
     def add_scan(self, scan, *, chunk: int | None = None, progress=None) -> None:
         """Backproject every acquired measurement of the paired ``scan`` not added yet."""
-        from nlos_lab.reconstruct.backprojection import add_scan_in_chunks
+        from nlos_lab.reconstruct.scan_chunks import add_scan_in_chunks
 
         add_scan_in_chunks(self, scan, chunk=chunk, progress=progress, min_chunk=MIN_CHUNK)
 

@@ -37,9 +37,13 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.core.extending import intrinsic
 
+from nlos_lab import jit_cache
 from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, voxel_centre
 from nlos_lab.reconstruct.simd import LANES, WINDOW
 from nlos_lab.reconstruct.window_kernel import EXTRA, window_row
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 GROUP = 4                   # a group is GROUP × GROUP voxels in (u, v), the LANES lanes
 BLOCK = 128                 # measurements per cache block (the tile's groups take turns over a block's rows)

@@ -217,7 +217,7 @@ class PhasorBackprojector:
 
     def add_scan(self, scan, *, chunk: int | None = None, progress=None) -> None:
         """Add every acquired position of ``scan`` not added yet, ``chunk`` positions at a time."""
-        from nlos_lab.reconstruct.backprojection import add_scan_in_chunks
+        from nlos_lab.reconstruct.scan_chunks import add_scan_in_chunks
 
         min_chunk = 1
         if self.paired:

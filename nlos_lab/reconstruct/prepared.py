@@ -18,17 +18,21 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from nlos_lab import jit_cache
 from nlos_lab.reconstruct.kernel import (
     PAD_FRONT,
     TILE_U,
     TILE_V,
     kernel_layout,
-    run_kernel,
     time_major_rows,
     time_major_stride,
 )
+from nlos_lab.reconstruct.kernel_front import run_kernel
 from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, pixel_groups
 from nlos_lab.reconstruct.window_kernel import EXTRA, window_row
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 
 @numba.njit(nogil=True, cache=True)

@@ -19,7 +19,7 @@ organised so that its inner loop reads no scattered memory:
   and 34 or more behind, so that any window that can touch measured bins lies inside the row and no lane
   needs clamping; a pixel whose window lies wholly in the padding is skipped (its terms are zero).
   :class:`PreparedScan` and :class:`Backprojector` build their images in this layout when this kernel is the
-  selected one (:func:`kernel.kernel_layout`); other layouts are converted by :func:`kernel.run_kernel`.
+  selected one (:func:`kernel.kernel_layout`); other layouts are converted by :func:`kernel_front.run_kernel`.
 * **Loop order for cache reuse**: per tile (default 16 × 16 voxels = 16 groups), pixels in chunks of
   :data:`CHUNK_PIXELS`, then lasers, then groups: the chunk's per-pixel terms of all groups (b', weights)
   stay in cache across the lasers, and a laser's image rows are shared by the tile's neighbouring groups.
@@ -39,6 +39,7 @@ import math
 import numba
 import numpy as np
 
+from nlos_lab import jit_cache
 from nlos_lab.reconstruct.kernel import (
     FASTMATH,
     PAD_BACK,
@@ -61,6 +62,9 @@ from nlos_lab.reconstruct.simd import (
     window_sum_unit,
     window_sum_weighted,
 )
+
+# numba's cache directory for this source version, chosen before the cached kernels below are defined
+jit_cache.configure()
 
 EXTRA = WINDOW              # zeros in front of a row's PAD_FRONT bin, so that any useful window is inside the row
 CHUNK_PIXELS = 64

@@ -39,7 +39,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.cli_scan import file_state, stop_on_signals
+    from nlos_lab.app.bench import open_bench
+    from nlos_lab.app.cli_scan import file_state, stop_on_signals
     from nlos_lab.figures import write_figure
     from nlos_lab.live import LiveReconstruction
     from nlos_lab.progress import ProgressBar
@@ -49,7 +50,6 @@ def run(args) -> int:
     from nlos_lab.reconstruct.ply import write_ply
     from nlos_lab.scanfile import read_scan
     from nlos_lab.sequencer import ScanRunner
-    from sim_devices.bench import open_sim_bench
 
     params = preset(args.preset)
     selected_kernel()          # a bad NLOS_KERNEL is refused before the scan, not after it
@@ -78,7 +78,7 @@ def run(args) -> int:
 
     try:
         with stop_on_signals(request_stop) as signals, \
-                open_sim_bench(scene, seed=args.seed) as bench:
+                open_bench(sim=True, scene=scene, seed=args.seed) as bench:
             runner = ScanRunner(protocol, bench, scan_path)
             current.append(runner)
             if signals:          # a stop asked for while the bench was opening

@@ -1,7 +1,9 @@
 """``nlos-lab devices probe`` and ``nlos-lab sim-devices``: reach devices by name from the command line.
 
-The concrete drivers and simulated devices are imported inside the commands, so the core never names
-them at import time.
+The probe talks to one device at a time through ``drivers.probe`` / ``drivers.probe_camera`` (it needs no
+bench geometry, so it opens no bench), reaching the camera as a scan would (:func:`nlos_lab.app.bench
+.camera_bridge`); the drivers and simulators are imported inside the commands, so that building the
+command line does not load them.
 """
 
 from __future__ import annotations
@@ -43,8 +45,13 @@ def _run_probe(args) -> int:
             print(line)
     if args.camera:
         from drivers.probe_camera import probe_camera
-        from sim_devices.usb_bridge import backend_from_env
+        from nlos_lab.app.bench import camera_bridge
 
-        for line in probe_camera(args.camera, backend=backend_from_env(args.camera_sim)):
-            print(line)
+        backend = camera_bridge(args.camera_sim)      # the same transport choice as a scan's
+        try:
+            for line in probe_camera(args.camera, backend=backend):
+                print(line)
+        finally:
+            if backend is not None:
+                backend.close()
     return 0

@@ -216,21 +216,10 @@ def stop_on_signals(stop):
 
 
 def _open(args, protocol, seed, info):
-    if args.sim:
-        from sim_devices.bench import open_sim_bench, open_sim_bench_for
+    from nlos_lab.app.bench import open_bench
 
-        if info is not None:     # exactly the rig the file was started on: scene, seed, pixels, bins, noise
-            return open_sim_bench_for(info, realistic_timing=args.realistic_timing)
-        return open_sim_bench(protocol.scene or "patch", seed=seed, realistic_timing=args.realistic_timing)
-    from nlos_lab.benchfile import load_bench_description
-    from nlos_lab.scripting import open_bench
-    from sim_devices.usb_bridge import backend_from_env
-
-    desc = load_bench_description(args.bench)
-    backend = backend_from_env(args.camera_sim)      # --camera-sim, else $NLOS_SC1_SIM, else real USB
-    bench = open_bench(galvo=args.galvo, camera=args.camera, geometry=desc.geometry,
-                       time_origin_s=desc.time_origin_s, calibration_spot=desc.calibration_spot,
-                       dark_counts_per_bin=desc.dark_counts_per_bin, camera_backend=backend)
-    if backend is not None:
-        bench.close_hooks.append(backend.close)      # the bridge's sockets
-    return bench
+    if args.sim:   # on --resume exactly the rig the file was started on: scene, seed, pixels, bins, noise
+        return open_bench(sim=True, resume=info, scene=protocol.scene or "patch", seed=seed,
+                          realistic_timing=args.realistic_timing)
+    # the camera over --camera-sim, else $NLOS_SC1_SIM, else real USB; the geometry from --bench
+    return open_bench(galvo=args.galvo, camera=args.camera, camera_sim=args.camera_sim, bench_file=args.bench)
