@@ -57,8 +57,13 @@ PNG = ROOT / "docs" / "tradeoff.png"
 def subset_positions(scan: Scan, n: int) -> Scan:
     """The scan restricted to ``n`` laser positions spread evenly over the acquired ones."""
     idx = np.unique(np.linspace(0, scan.setup.n_positions - 1, n).round().astype(int))
+    truth = scan.ground_truth
+    if truth is not None:       # the injected jitter and power are per position too
+        truth = replace(truth, jitter_s=None if truth.jitter_s is None else truth.jitter_s[idx],
+                        power=None if truth.power is None else truth.power[idx])
     return replace(scan, setup=scan.setup.subset(positions=idx), images=scan.images[idx],
-                   acquired=scan.acquired[idx], jitter_s=scan.jitter_s[idx], power=scan.power[idx])
+                   acquired=scan.acquired[idx], jitter_s=scan.jitter_s[idx], power=scan.power[idx],
+                   ground_truth=truth)
 
 
 def planar_targets(scene) -> list[tuple[np.ndarray, float]]:
@@ -223,6 +228,9 @@ def main(argv=None) -> int:
     ap.add_argument("--local-cluster", action="store_true", help="run the grid on nlos-lab sweep's local cluster")
     ap.add_argument("--smoke", action="store_true",
                     help="tiny scans (8 positions × 96 pixels), one run each; print the table, write nothing")
+    ap.add_argument("--confocal", action="store_true",
+                    help="instead of the streak scenes, the confocal captures (letters, a large tilted board): every "
+                         "preset with bp, phasor and fk; written to its own section")
     ap.add_argument("--plot-only", action="store_true",
                     help="redraw docs/tradeoff.png from the table already in docs/benchmarks.md, measure nothing")
     args = ap.parse_args(argv)
@@ -238,7 +246,7 @@ def main(argv=None) -> int:
     log = open(work / "progress.log", "w")  # the sweep's progress lines
     client = cluster = None
     if args.scheduler or args.local_cluster:
-        from nlos_lab.cli_sweep import open_client, run_on_client
+        from nlos_lab.app.cli_sweep import open_client, run_on_client
 
         client, cluster, where = open_client(args.scheduler, 64)
         print(f"running on {where}", flush=True)
@@ -249,7 +257,10 @@ def main(argv=None) -> int:
         def execute(tasks):
             return run_sequential(tasks, stream=log)
     try:
-        rows = measure_grid(args, work, execute, n_pos, n_pix)
+        if args.confocal:
+            rows = measure_confocal(args, work, execute, 16 if args.smoke else None)
+        else:
+            rows = measure_grid(args, work, execute, n_pos, n_pix)
     finally:
         log.close()
         if client is not None:
@@ -260,6 +271,10 @@ def main(argv=None) -> int:
     total = time.perf_counter() - t_start
     if args.smoke:
         print(markdown_table(HEADER, rows))
+        return 0
+    if args.confocal:
+        update_section(CONFOCAL_SECTION, confocal_body(args, rows, total))
+        print(f"wrote docs/benchmarks.md section {CONFOCAL_SECTION!r} in {total:.0f} s")
         return 0
     plot(series_from_rows(rows), PNG)
     methods = "" if args.methods == "bp" else f" --methods {args.methods}"
@@ -367,6 +382,69 @@ def measure_grid(args, work: Path, execute, n_pos: int, n_pix: int) -> list[list
     for first, runs in run([p for p, _ in subsets], presets="balanced", box=letters_box):
         add("sweep", "letters-iti", f"positions {counts[first['scan']]}", first, runs, table)
     return table
+
+
+CONFOCAL_SECTION = "Speed–accuracy trade-off on confocal captures (bench/tradeoff.py --confocal)"
+
+
+def measure_confocal(args, work: Path, execute, n_spots: int | None) -> list[list]:
+    """The confocal captures of ``_confocal_captures`` through the sweep path: every preset × bp, phasor, fk."""
+    from _confocal_captures import CAPTURES, N_SPOTS, confocal_capture
+
+    scenes, paths = {}, {}
+    for name in CAPTURES:
+        t0 = time.perf_counter()
+        scan, scene = confocal_capture(name, n_spots=n_spots or N_SPOTS)
+        scenes[name], paths[name] = scene, write_scan(work / f"{name}.h5", scan)
+        print(f"simulated {name} ({scan.setup.n_positions} spots × {scan.setup.n_bins} bins) in "
+              f"{time.perf_counter() - t0:.1f} s", flush=True)
+    names = {str(p): n for n, p in paths.items()}
+    execute(make_tasks([paths["letters-confocal"]], work / "warm", presets="fast", methods="bp,phasor,fk"))
+    rounds = []
+    for k in range(max(args.repeats, 1)):
+        out = work / f"confocal-round{k}"
+        out.mkdir()
+        tasks = make_tasks(list(paths.values()), out, presets="fast,balanced,fine", methods="bp,phasor,fk")
+        if rounds:      # later rounds only for the tasks that are quick enough to repeat
+            keep = [i for i, r in enumerate(rounds[0]) if r["status"] == "done"
+                    and k < (args.fine_repeats if r["total_s"] > 8.0 else args.repeats)]
+            done = execute([tasks[i] for i in keep])
+            rows_k = [None] * len(tasks)
+            for i, r in zip(keep, done, strict=True):
+                rows_k[i] = r
+            rounds.append(rows_k)
+        else:
+            rounds.append(execute(tasks))
+    table = []
+    for i, first in enumerate(rounds[0]):
+        scene_name = names[first["scan"]]
+        setting = f"{first['preset']}, method {first['method'] or 'bp'}"
+        if first["status"] != "done":
+            print(f"preset {scene_name} {setting}: {first['status']}: {first['reason']}", flush=True)
+            continue
+        runs = [r[i] for r in rounds if r[i] is not None]
+        table.append(row("preset", scene_name, setting, summarise(runs, scenes[scene_name])))
+        print(" | ".join(map(str, table[-1])), flush=True)
+    return table
+
+
+def confocal_body(args, rows, total: float) -> str:
+    return "\n".join([
+        f"Machine: {machine_line()}. Written by `python bench/tradeoff.py --confocal --repeats {args.repeats} "
+        f"--fine-repeats {args.fine_repeats}` in {total:.0f} s (including simulating the two captures).",
+        "",
+        "Confocal captures (laser and sensor on the same wall spot, a regular 64 × 64 grid; "
+        "`bench/_confocal_captures.py`): `letters-confocal`, the letters I, T, I at 22, 24, 26 cm behind a "
+        "0.4 m grid, 8 ps bins; `board-confocal`, a 35 × 35 cm board tilted 30° at 66–84 cm behind a 0.8 m "
+        "grid, 16 ps bins; forward model, 500 counts peak, Poisson noise. Every row is a task of the "
+        "`nlos-lab sweep` path run end to end (coarse pass → fine grid → method → confidence → surfaces), one "
+        "after another in one process; times are medians of `runs` runs. f-k migration has no voxel × "
+        "measurement updates (its G updates column is 0). Depth error, Chamfer and outliers as in the streak "
+        "table; the tilted board has no single depth, so only Chamfer and outliers. The machine is shared "
+        "with other work, so times carry tens of percent of noise.",
+        "",
+        markdown_table(HEADER, rows),
+    ])
 
 
 if __name__ == "__main__":
