@@ -40,7 +40,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from nlos_lab.app.bench import open_bench
-    from nlos_lab.app.cli_scan import file_state, stop_on_signals
+    from nlos_lab.app.cli_scan import RunnerStopper, file_state, stop_on_signals
     from nlos_lab.figures import write_figure
     from nlos_lab.live import LiveReconstruction
     from nlos_lab.progress import ProgressBar
@@ -69,20 +69,12 @@ def run(args) -> int:
     bar = ProgressBar("scan + live reconstruction", protocol.n_positions, unit="positions")
     state: dict = {"live": None, "done": 0}
 
-    current = []
-
-    def request_stop() -> bool:
-        for r in current:
-            r.abort()
-        return True
-
+    stopper = RunnerStopper()
     try:
-        with stop_on_signals(request_stop) as signals, \
+        with stop_on_signals(stopper.stop) as signals, \
                 open_bench(sim=True, scene=scene, seed=args.seed) as bench:
             runner = ScanRunner(protocol, bench, scan_path)
-            current.append(runner)
-            if signals:          # a stop asked for while the bench was opening
-                runner.abort()
+            stopper.attach(runner, signals)
 
             def on_event(ev):
                 if ev.kind == "started":

@@ -115,21 +115,13 @@ def _scan(args, protocol, out: Path, seed: int, info) -> int:
             print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
     hint = _resume_hint(args, out)
-    current = []
-
-    def request_stop() -> bool:
-        for r in current:
-            r.abort()
-        return True
-
+    stopper = RunnerStopper()
     try:
-        with stop_on_signals(request_stop) as signals, \
+        with stop_on_signals(stopper.stop) as signals, \
                 _open(args, protocol, seed, info) as bench:
             runner = ScanRunner(None if info is not None else protocol, bench, out, resume=info is not None,
                                 on_event=on_event)
-            current.append(runner)
-            if signals:          # a stop asked for while the bench was opening
-                runner.abort()
+            stopper.attach(runner, signals)
             outcome = runner.run()
     except KeyboardInterrupt:
         signals = ["interrupt"]
@@ -187,6 +179,24 @@ def file_state(out: Path, positions: int) -> str:
     except (NlosLabError, OSError, KeyError) as err:
         return f"{out} could not be read back ({err})"
     return f"{acquired}/{positions} positions are safe in {out}"
+
+
+class RunnerStopper:
+    """The scan runners a stop signal must end: :meth:`stop` (the handler of :func:`stop_on_signals`) asks each
+    attached runner to end between positions; a runner attached after a signal already came is stopped at once."""
+
+    def __init__(self):
+        self._runners = []
+
+    def stop(self) -> bool:
+        for runner in self._runners:
+            runner.abort()
+        return True
+
+    def attach(self, runner, received) -> None:
+        self._runners.append(runner)
+        if received:             # a stop asked for while the bench was opening
+            runner.abort()
 
 
 @contextlib.contextmanager
