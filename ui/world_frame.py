@@ -23,9 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlos_lab.reconstruct.world_views import column_points as _figure_column_points
+
 MM = 1e3
 MAX_SLICES = 256          # depth samples per line of sight in a max projection through a tilted grid
-_WALL_NORMAL = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -102,25 +103,16 @@ def max_projection(volume: np.ndarray, grid, raster: WorldRaster) -> np.ndarray:
 
 
 def column_points(grid, depth_map: np.ndarray, *, offsets=((0.0, 0.0),)) -> tuple[np.ndarray, np.ndarray]:
-    """World points (K, 3) m of the columns with a finite depth, and their depths (K,) m.
-
-    A column (a, b) is the line ``origin + a·du·u + b·dv·v + t·w``; its surface point is where that line is
-    ``depth`` from the wall plane z = 0. ``offsets`` (in voxels along u, v) sample the column's footprint.
-    """
+    """World points (K, 3) m of the columns with a finite depth, and their depths (K,) m: the figures' own
+    :func:`nlos_lab.reconstruct.world_views.column_points`, once per offset (voxels along u, v) so the
+    points sample each column's footprint."""
     depth = np.asarray(depth_map, dtype=np.float64)
-    a, b = np.nonzero(np.isfinite(depth))
-    d = depth[a, b]
-    if len(a) == 0:
-        return np.zeros((0, 3)), np.zeros(0)
-    w = grid.axes[2]
-    wz = float(w @ _WALL_NORMAL)
     pts, depths = [], []
-    for du, dv in offsets:
-        base = grid.voxel_to_world(np.stack([a + du, b + dv, np.zeros_like(d)], axis=1))
-        t = (d - base @ _WALL_NORMAL) / wz
-        pts.append(base + t[:, None] * w)
-        depths.append(d)
-    return np.concatenate(pts), np.concatenate(depths)
+    for offset in offsets:
+        p, ab = _figure_column_points(depth, grid, offset)
+        pts.append(p)
+        depths.append(depth[ab[:, 0], ab[:, 1]])
+    return np.concatenate(pts).reshape(-1, 3), np.concatenate(depths)
 
 
 _QUARTERS = ((-0.25, -0.25), (-0.25, 0.25), (0.25, -0.25), (0.25, 0.25))

@@ -125,9 +125,10 @@ def max_projections(volume: np.ndarray, grid: VoxelGrid, pitch_m: float | None =
     return out
 
 
-def column_points(depth_map: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+def column_points(depth_map: np.ndarray, grid: VoxelGrid, offset=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """World points (K, 3) m where each grid column (a, b, ·) meets the plane z = its depth, and their (K, 2)
-    column indices; columns without a surface (NaN) are left out."""
+    column indices; columns without a surface (NaN) are left out. ``offset`` (voxels along u, v) moves the
+    line within the column's cross-section, to sample its footprint instead of its centre."""
     depth = np.asarray(depth_map, dtype=np.float64)
     if depth.shape != grid.shape[:2]:
         raise InvalidParameterError(f"depth map shape {depth.shape} does not match the grid columns {grid.shape[:2]}")
@@ -135,7 +136,7 @@ def column_points(depth_map: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, n
     w = grid.axes[2]
     if w[2] <= 1e-9:
         raise InvalidParameterError("the grid's w axis must point away from the wall (+z) to draw a depth map")
-    foot = grid.voxel_to_world(np.stack([a, b, np.zeros_like(a)], axis=1).astype(np.float64))
+    foot = grid.voxel_to_world(np.stack([a + float(offset[0]), b + float(offset[1]), np.zeros(len(a))], axis=1))
     t = (depth[a, b] - foot[:, 2]) / w[2]
     return foot + t[:, None] * w, np.stack([a, b], axis=1)
 
