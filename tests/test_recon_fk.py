@@ -216,6 +216,21 @@ def test_streak_scan_is_refused():
     assert "streak layout" in _one_line(err)
 
 
+def test_reconstruct_refuses_a_streak_scan_for_fk_before_the_coarse_pass():
+    """A capture f-k cannot migrate is refused before any backprojection: no pass reports progress."""
+    from nlos_lab.reconstruct.params import preset
+    from nlos_lab.reconstruct.pipeline import reconstruct
+
+    setup = default_setup(n_positions=3, n_pixels=5, n_bins=8)
+    scan = Scan(setup=setup, images=np.zeros((3, 5, 8), np.float32), acquired=np.ones(3, dtype=bool),
+                jitter_s=np.zeros(3), power=np.ones(3))
+    messages = []
+    with pytest.raises(ReconstructionError) as err:
+        reconstruct(scan, preset("fast").with_(method="fk"), progress=messages.append)
+    assert "streak layout" in _one_line(err)
+    assert messages == []
+
+
 def _moved(index, delta):
     spots = _spots(6, 5, 0.25, 0.2)
     spots[index] += delta

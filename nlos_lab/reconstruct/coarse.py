@@ -180,7 +180,12 @@ def object_voxels(conf: np.ndarray, grid: VoxelGrid, threshold: float, heat: np.
     few laser positions are scanned: their second derivative is strong but the ellipsoids of only some
     positions meet there, so their heat stays well below a real surface's.
     """
-    idx = np.argwhere(object_mask(conf, threshold, heat, min_heat))
+    return masked_voxels(object_mask(conf, threshold, heat, min_heat), conf, grid)
+
+
+def masked_voxels(mask: np.ndarray, conf: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (K, 3) and confidences (K,) of the voxels of ``mask``."""
+    idx = np.argwhere(mask)
     return grid.voxel_to_world(idx).reshape(-1, 3), conf[tuple(idx.T)]
 
 

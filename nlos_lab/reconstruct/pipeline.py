@@ -11,7 +11,14 @@ import numpy as np
 from nlos_lab.errors import MemoryBudgetError, ReconstructionError
 from nlos_lab.reconstruct.adaptive import refine
 from nlos_lab.reconstruct.backprojection import backproject_scan
-from nlos_lab.reconstruct.coarse import check_box_reach, extent_voxels, fine_grid, object_mask, search_grid
+from nlos_lab.reconstruct.coarse import (
+    check_box_reach,
+    extent_voxels,
+    fine_grid,
+    masked_voxels,
+    object_mask,
+    search_grid,
+)
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
 from nlos_lab.reconstruct.kernel import selected_kernel
@@ -113,13 +120,8 @@ def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, ti
 
 def _fk_heat(scan, grid: VoxelGrid, params: ReconParams) -> np.ndarray:
     """f-k migration's volume on ``grid`` (float64, non-negative), from nlos_lab.reconstruct.fk."""
-    try:
-        from nlos_lab.reconstruct.fk import fk_volume
-    except ModuleNotFoundError as err:
-        if err.name != "nlos_lab.reconstruct.fk":
-            raise
-        raise ReconstructionError("f-k migration is not available in this installation "
-                                  "(nlos_lab.reconstruct.fk is missing); use --method bp or phasor") from None
+    from nlos_lab.reconstruct.fk import fk_volume
+
     vol = np.asarray(fk_volume(scan, grid, params, progress=None), dtype=np.float64)
     if vol.shape != tuple(grid.shape):
         raise ReconstructionError(f"f-k migration returned a volume of shape {vol.shape}, expected {grid.shape}")
@@ -186,6 +188,9 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     if params.method == "phasor":       # a wavelength the bins cannot carry is refused before any work
         from nlos_lab.reconstruct.phasor import phasor_pulse
         pulse = phasor_pulse(params, setup.time_bin_s, params.time_factor)
+    elif params.method == "fk":         # so is a capture f-k cannot migrate (not confocal on a planar grid)
+        from nlos_lab.reconstruct.fk import check_confocal_grid
+        check_confocal_grid(scan)
     timings: dict = {}
     coarse_vol = None
     coarse_info: dict = {}
@@ -210,8 +215,7 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
                              progress=progress, label="coarse pass", chunk=None)
         core = object_mask(coarse_vol.confidence, params.coarse_threshold, heat=coarse_vol.heatmap,
                            min_heat=params.coarse_min_heat)
-        idx = np.argwhere(core)
-        pts, weights = search.voxel_to_world(idx).reshape(-1, 3), coarse_vol.confidence[tuple(idx.T)]
+        pts, weights = masked_voxels(core, coarse_vol.confidence, search)
         extent = extent_voxels(core, coarse_vol.filtered, search, params.coarse_extent_v, heat=coarse_vol.heatmap,
                                min_heat=params.coarse_min_heat)
         grid = fine_grid(pts, weights, search, setup.wall_normal, params.voxel_size_m, params.margin_m,
