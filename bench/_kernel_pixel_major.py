@@ -1,7 +1,7 @@
 """The backprojection kernel before the tiled and window kernels (pixel-major images, 8 × 8 tiles, numba indexing).
 
 Kept only as the baseline of ``bench/backprojection.py``, which times it in the same run as the current
-kernel (``nlos_lab.reconstruct.kernel``). Not used by the package.
+kernel (``nlos_lab.reconstruct.kernels.gather``). Not used by the package.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 from nlos_lab.geometry import C_M_PER_S
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_FRONT, padded_row_stride
+from nlos_lab.reconstruct.kernels.gather import FASTMATH, PAD_FRONT, padded_row_stride
 
 
 @numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)

@@ -3,14 +3,14 @@
 The kernels run on the same random images and grid, in the same process, taking turns:
 
 * **pixel-major**: the kernel before the tiled and window kernels (``bench/_kernel_pixel_major.py``), the baseline;
-* **gather**: ``nlos_lab.reconstruct.kernel.backproject_tiles`` (time-major images, 16 × 16 tiles, 32-bit
+* **gather**: ``nlos_lab.reconstruct.kernels.gather.backproject_tiles`` (time-major images, 16 × 16 tiles, 32-bit
   index gathers), the kernel for CPUs without AVX-512;
 * **gather-only**: the gather kernel's loops, tiles and loads with the arithmetic taken out: the per-voxel
   bin offsets are truncated to integers once per tile, and the inner loop only adds them, clamps, loads
   bins k and k + 1 of the pixel and sums the two loads (no interpolation, no weights, no float-to-int
   conversion). It reads the same image elements (to within one bin) in the same order: the practical
   ceiling of that access pattern;
-* **window**: ``nlos_lab.reconstruct.window_kernel`` (what runs on AVX-512 CPUs, this machine included):
+* **window**: ``nlos_lab.reconstruct.kernels.window`` (what runs on AVX-512 CPUs, this machine included):
   groups of 16 voxels, a 32-bin window of each pixel row loaded and looked up in registers;
 * **window load-only**: the window kernel's loops and loads (per-pixel offsets and weights, the two window
   loads) combined with bitwise ORs instead of the lookups and arithmetic: that kernel's ceiling.
@@ -34,7 +34,7 @@ runs after one warm-up run, wall time and process CPU time (both threads), the s
 ``--paired`` times the paired kernels instead (its own section of docs/benchmarks.md): a confocal capture of
 64 × 64 spots over 0.8 m × 0.8 m with 2048 bins of 4 ps (random transients, the y-tal convention: bin 0 at
 zero round trip), backprojected by the gather kernel of ``reconstruct/paired.py`` and by the window kernel
-of ``reconstruct/paired_window.py`` (16-voxel groups, a 32-bin window of each transient looked up in
+of ``reconstruct/kernels/paired_window.py`` (16-voxel groups, a 32-bin window of each transient looked up in
 registers) into (a) the fine grid of a board about 70 cm away (3 mm voxels, as the ``balanced`` preset) and
 (b) the coarse pass's search cube (16 mm voxels, bins summed by 4 as the coarse pass does).
 
@@ -59,12 +59,12 @@ from _kernel_pixel_major import run_baseline  # noqa: E402
 from _report import machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import C_M_PER_S, default_setup, fit_time_window  # noqa: E402
-from nlos_lab.reconstruct import kernel as K  # noqa: E402
-from nlos_lab.reconstruct import window_kernel as W  # noqa: E402
 from nlos_lab.reconstruct.grid import VoxelGrid  # noqa: E402
-from nlos_lab.reconstruct.kernel import all_tiles, load_at, tile_terms  # noqa: E402
-from nlos_lab.reconstruct.kernel_front import run_kernel  # noqa: E402
-from nlos_lab.reconstruct.simd import avx512_available  # noqa: E402
+from nlos_lab.reconstruct.kernels import gather as K  # noqa: E402
+from nlos_lab.reconstruct.kernels import window as W  # noqa: E402
+from nlos_lab.reconstruct.kernels.gather import all_tiles, load_at, tile_terms  # noqa: E402
+from nlos_lab.reconstruct.kernels.selection import run_kernel  # noqa: E402
+from nlos_lab.reconstruct.kernels.simd import avx512_available  # noqa: E402
 
 SECTION = "Backprojection kernel (bench/backprojection.py)"
 PAIRED_SECTION = "Paired kernel (bench/backprojection.py --paired)"
@@ -193,7 +193,7 @@ def timed_round_robin(fns: dict, repeats: int) -> dict:
 
 def paired_case(time_factor: int, seed: int = 0):
     """The 64 × 64 × 2048 confocal capture (bins summed by ``time_factor``): spots, r1 = r4, jitter, rows."""
-    from nlos_lab.reconstruct.kernel import pad_images
+    from nlos_lab.reconstruct.kernels.gather import pad_images
 
     n = 64
     xs = np.linspace(-0.4, 0.4, n)

@@ -83,7 +83,7 @@ def stats_ms(lateness_s: np.ndarray) -> dict:
 
 
 def measure(args) -> tuple[list[dict], list[dict], dict]:
-    from nlos_lab.protocols import load_protocol
+    from nlos_lab.acquisition.protocols import load_protocol
     from ui.app import make_window
 
     QtWidgets.QApplication.instance() or QtWidgets.QApplication([])

@@ -50,9 +50,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-fine", action="store_true", help="skip the mannequin at the fine preset")
     args = ap.parse_args(argv)
 
+    from nlos_lab.io.scanfile import read_scan
     from nlos_lab.reconstruct import preset
     from nlos_lab.reconstruct.accuracy import chamfer_distance, outlier_fraction
-    from nlos_lab.scanfile import read_scan
     from nlos_lab.scenes import make_scene
 
     rows = []

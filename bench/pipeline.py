@@ -45,7 +45,7 @@ CACHE = Path(os.environ.get("NLOS_BENCH_CACHE", "/tmp/nlos-bench-scans"))
 def scan_file(name: str) -> Path:
     """The scene's simulated scan (60 × 672 × 512, seed 7), simulated once and kept in CACHE."""
     from nlos_lab.geometry import default_setup
-    from nlos_lab.scanfile import write_scan
+    from nlos_lab.io.scanfile import write_scan
     from nlos_lab.scenes import make_scene
     from nlos_lab.simulate import simulate_scan
 
@@ -61,8 +61,8 @@ def scan_file(name: str) -> Path:
 
 def child(path: str, adaptive: bool, out: str) -> int:
     """One end-to-end fine-preset reconstruction in this (fresh) process; writes timings and results."""
+    from nlos_lab.io.scanfile import read_scan
     from nlos_lab.reconstruct import preset, reconstruct
-    from nlos_lab.scanfile import read_scan
 
     scan = read_scan(path)
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs per measurement (the median is reported)")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
     args = ap.parse_args(argv)
-    from nlos_lab.scanfile import read_scan
+    from nlos_lab.io.scanfile import read_scan
 
     t_start = time.perf_counter()
     load_before = os.getloadavg()

@@ -4,7 +4,7 @@ Two small simulated scans (``patch`` and ``letters-iti``, 12 laser positions × 
 presets fast, balanced × voxel sizes 4, 5, 6 mm = 12 tasks, each the whole ``nlos-lab reconstruct``
 (coarse pass, fine pass, filter, confidence, surfaces, files) as ``nlos-lab sweep`` runs it:
 
-* *one process*: :func:`nlos_lab.sweep.run_sequential` (numba on all cores, one task after another);
+* *one process*: :func:`nlos_lab.reconstruct.sweep.run_sequential` (numba on all cores, one task after another);
 * *LocalCluster*: ``nlos-lab sweep``'s own cluster (workers × numba threads = the cores) and
   :func:`nlos_lab.app.cli_sweep.run_on_client`.
 
@@ -36,10 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import default_setup  # noqa: E402
-from nlos_lab.scanfile import write_scan  # noqa: E402
+from nlos_lab.io.scanfile import write_scan  # noqa: E402
+from nlos_lab.reconstruct.sweep import make_tasks, run_sequential  # noqa: E402
 from nlos_lab.scenes import make_scene  # noqa: E402
 from nlos_lab.simulate import simulate_scan  # noqa: E402
-from nlos_lab.sweep import make_tasks, run_sequential  # noqa: E402
 
 SECTION = "Batch sweep on Dask (bench/sweep.py)"
 DATASETS = ("heatmap", "filtered", "confidence", "depth_map", "points")

@@ -10,7 +10,7 @@ it measures the reconstruction time (median of ``--repeats`` runs) and the accur
 * Chamfer distance between the surface points and the true surface samples;
 * outlier fraction: surface points more than 1 cm from the true surface.
 
-Every reconstruction runs through the batch path of ``nlos-lab sweep`` (``nlos_lab.sweep``: the task list,
+Every reconstruction runs through the batch path of ``nlos-lab sweep`` (``nlos_lab.reconstruct.sweep``: the task list,
 each task the ``nlos-lab reconstruct`` command with that setting, the summary rows), so the published table
 comes from the same code as a user's sweep: one after another in this process by default (undisturbed
 times), or on a Dask cluster with ``--scheduler ADDRESS`` / ``--local-cluster``. ``--methods bp,phasor``
@@ -42,13 +42,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import ROOT, machine_line, markdown_table, update_section  # noqa: E402
 
 from nlos_lab.geometry import default_setup  # noqa: E402
+from nlos_lab.io.scanfile import write_scan  # noqa: E402
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint  # noqa: E402
 from nlos_lab.reconstruct.recfile import read_reconstruction  # noqa: E402
+from nlos_lab.reconstruct.sweep import make_tasks, run_sequential  # noqa: E402
 from nlos_lab.scan import Scan  # noqa: E402
-from nlos_lab.scanfile import write_scan  # noqa: E402
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene  # noqa: E402
 from nlos_lab.simulate import simulate_scan  # noqa: E402
-from nlos_lab.sweep import make_tasks, run_sequential  # noqa: E402
 
 SECTION = "Speed–accuracy trade-off (bench/tradeoff.py)"
 PNG = ROOT / "docs" / "tradeoff.png"
@@ -284,8 +284,8 @@ def main(argv=None) -> int:
         "",
         "Scans simulated at the paper's size (60 positions × 672 pixels × 512 bins of 2 ps, noise, jitter, "
         "power drift, calibration spot) and written to scan files; every row is a task of the `nlos-lab "
-        "sweep` path (`nlos_lab.sweep`: the `nlos-lab reconstruct` command with that setting), run one after "
-        "another in one process. *preset* rows run the whole pipeline (coarse pass → fine grid → "
+        "sweep` path (`nlos_lab.reconstruct.sweep`: the `nlos-lab reconstruct` command with that setting), "
+        "run one after another in one process. *preset* rows run the whole pipeline (coarse pass → fine grid → "
         "filter → confidence → surfaces); *sweep* rows run the fine pass alone (`--box`) on the world-aligned "
         "box around the grid the balanced preset's coarse pass set up for `letters-iti` (larger than that "
         "tilted grid), changing one setting of `balanced` (3 mm voxels, pixels /2). "

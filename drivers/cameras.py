@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from drivers.remoteex import RemoteExCamera, is_remoteex_address
 from drivers.sc1 import SC1Camera
-from nlos_lab.devices import StreakCamera
+from nlos_lab.acquisition.devices import StreakCamera
 
 ADDRESS_FORMS = "VID:PID[:SERIAL] (SC-1 on USB) or remoteex://HOST[:PORT] (HPD-TA RemoteEx)"
 

@@ -1,6 +1,6 @@
 """Driver for the GD-2 two-axis galvo DAC over a serial line (pyserial).
 
-Layers: :class:`GD2Galvo` (the :class:`~nlos_lab.devices.GalvoScanner` hooks) -> command/reply
+Layers: :class:`GD2Galvo` (the :class:`~nlos_lab.acquisition.devices.GalvoScanner` hooks) -> command/reply
 transactions with retries (this module) -> framing and checksums (:mod:`drivers.gd2_protocol`) -> the
 transport, any pyserial port name or URL opened with :func:`serial.serial_for_url` (``/dev/ttyUSB0``,
 ``/dev/pts/N``, ``socket://127.0.0.1:PORT``, ``loop://``).
@@ -29,7 +29,7 @@ import time
 import serial
 
 from drivers import gd2_protocol as proto
-from nlos_lab.devices import GalvoResetError, GalvoScanner, Identity
+from nlos_lab.acquisition.devices import GalvoResetError, GalvoScanner, Identity
 from nlos_lab.errors import (
     DeviceDisconnectedError,
     DeviceNotFoundError,

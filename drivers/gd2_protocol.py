@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 
-from nlos_lab.devices import GalvoBusyError, GalvoCommandError, NotArmedError
+from nlos_lab.acquisition.devices import GalvoBusyError, GalvoCommandError, NotArmedError
 from nlos_lab.errors import (
     DeviceProtocolError,
     DeviceRefusedError,

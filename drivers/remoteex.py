@@ -1,7 +1,8 @@
 """Hamamatsu streak systems run by HPD-TA, driven over its RemoteEx TCP server
 (``shared/devices/hamamatsu-remoteex.md``).
 
-Layers: :class:`RemoteExCamera` (the :class:`~nlos_lab.devices.StreakCamera` hooks) -> :mod:`drivers.remoteex_protocol`
+Layers: :class:`RemoteExCamera` (the :class:`~nlos_lab.acquisition.devices.StreakCamera` hooks) ->
+:mod:`drivers.remoteex_protocol`
 (message and value formats) -> two TCP sockets (:class:`_Link`): the command port and the data port next
 to it. ``RemoteExCamera.from_address("remoteex://HOST[:PORT]")``; the port defaults to 1001.
 
@@ -41,7 +42,7 @@ from dataclasses import replace
 import numpy as np
 
 from drivers import remoteex_protocol as proto
-from nlos_lab.devices import (
+from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraBusyError,
     CameraSettings,

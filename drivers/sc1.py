@@ -1,6 +1,7 @@
 """SC-1 streak camera driver over pyusb (``shared/devices/streak-camera-sc1.md``).
 
-Layers: :class:`SC1Camera` (the :class:`~nlos_lab.devices.StreakCamera` hooks) -> :mod:`drivers.sc1_protocol`
+Layers: :class:`SC1Camera` (the :class:`~nlos_lab.acquisition.devices.StreakCamera` hooks) ->
+:mod:`drivers.sc1_protocol`
 (byte layouts) -> pyusb (``usb.core.find(..., backend=...)``, ``ctrl_transfer``, ``read``). The pyusb
 backend is passed in: ``None`` picks pyusb's default (libusb on a real bench), a simulated bus from
 ``sim_devices`` exercises the same calls.
@@ -10,7 +11,7 @@ Behaviour the manual leaves to the host (see docs/devices_sc1.md):
   returns fewer bytes than asked (a short or zero-length packet) ends the frame's transfer.
 - A frame whose magic, sizes or CRC-32 do not check is dropped; after the acquisition the missing frames
   are asked for again with a new START, at most ``max_frame_retries`` times (default 3), then
-  :class:`~nlos_lab.devices.FrameTransferError` carries the good frames.
+  :class:`~nlos_lab.acquisition.devices.FrameTransferError` carries the good frames.
 - A STALL on endpoint 0 (``USBError`` with errno EPIPE) is followed by GET_STATUS and turned into the
   error its "last error" names. While waiting for a frame, GET_STATUS is polled too, so an acquisition
   that stopped in the camera (no trigger, tube protection) raises that error instead of timing out.
@@ -27,7 +28,7 @@ import usb.core
 import usb.util
 
 from drivers import sc1_protocol as proto
-from nlos_lab.devices import (
+from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraBusyError,
     CameraDisconnectedError,

@@ -2,7 +2,7 @@
 
 numba's on-disk cache (``cache=True``) notices an edit of a function's own file, not of the modules that
 function takes constants or inlined helpers from: a kernel compiled against ``kernel.PAD_FRONT`` or the
-intrinsics of ``reconstruct/simd.py`` would keep running the old value after an upgrade that changed only
+intrinsics of ``reconstruct/kernels/simd.py`` would keep running the old value after an upgrade that changed only
 those modules, and compute wrong heatmaps without any error. So, unless the user has chosen a cache
 directory (``NUMBA_CACHE_DIR``, whose invalidation is then theirs), the package points numba at
 ``$XDG_CACHE_HOME/nlos-lab/numba/<hash of every .py file of nlos_lab>`` (``~/.cache`` without XDG): any change

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 
 import nlos_lab
-from nlos_lab.calibration import measure_spot
+from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
 from nlos_lab.geometry import Setup, default_setup, fit_time_window

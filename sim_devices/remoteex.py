@@ -576,7 +576,7 @@ class SimRemoteEx:
             return f"8,{name}", None
         if args[1] != "IMG":
             return f"2,{name}", None
-        from nlos_lab.hpdta_img import ImgFile, write_img
+        from nlos_lab.io.hpdta_img import ImgFile, write_img
 
         overwrite = len(args) > 3 and args[3].lower() in ("1", "true", "yes", "overwrite")
         p = self.parameters()

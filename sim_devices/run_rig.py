@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
                         remoteex_port=None if args.remoteex_port < 0 else args.remoteex_port)
     try:
         if args.write_bench:
-            from nlos_lab.benchfile import write_bench_description
+            from nlos_lab.io.benchfile import write_bench_description
 
             r = running.rig
             write_bench_description(args.write_bench, r.setup, r.time_origin_s, r.calibration_spot,

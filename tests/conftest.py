@@ -35,7 +35,7 @@ def window(qtbot, tmp_path):
 
 
 def _kernels():
-    from nlos_lab.reconstruct.simd import avx512_available
+    from nlos_lab.reconstruct.kernels.simd import avx512_available
 
     return ["gather", "window"] if avx512_available() else ["gather"]
 
@@ -43,7 +43,7 @@ def _kernels():
 @pytest.fixture(params=_kernels())
 def each_kernel(request, monkeypatch):
     """Runs the test once per backprojection kernel this CPU has (the window kernel needs AVX-512F)."""
-    from nlos_lab.reconstruct.kernel import KERNEL_ENV
+    from nlos_lab.reconstruct.kernels.gather import KERNEL_ENV
 
     monkeypatch.setenv(KERNEL_ENV, request.param)
     return request.param

@@ -26,10 +26,10 @@ def _box(scan):
 
 def main(list_path: str) -> int:
     from nlos_lab.errors import NlosLabError
+    from nlos_lab.io.ytal import load_capture
+    from nlos_lab.reconstruct.kernels.simd import avx512_available
     from nlos_lab.reconstruct.params import preset
     from nlos_lab.reconstruct.pipeline import reconstruct
-    from nlos_lab.reconstruct.simd import avx512_available
-    from nlos_lab.ytal import load_capture
 
     kernels = ["gather", "window"] if avx512_available() else ["gather"]
     params = preset("fast").with_(voxel_size_m=0.01)

@@ -14,7 +14,7 @@ import pytest
 
 from drivers.remoteex import RemoteExCamera
 from drivers.sc1 import SC1Camera
-from nlos_lab.devices import (
+from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraBusyError,
     CameraSettings,

@@ -7,7 +7,7 @@ import pytest
 import usb.core
 
 from drivers.sc1 import SC1Camera
-from nlos_lab.devices import (
+from nlos_lab.acquisition.devices import (
     CameraBusyError,
     CameraDisconnectedError,
     CameraValueRefusedError,

@@ -3,9 +3,9 @@
 import numpy as np
 
 from nlos_lab.cli import main
-from nlos_lab.png import depth_picture
+from nlos_lab.io.images import depth_picture
+from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import read_reconstruction
-from nlos_lab.scanfile import read_scan
 
 
 def test_demo_writes_every_result_and_prints_where(tmp_path, capsys):

@@ -8,10 +8,10 @@ import pytest
 
 from nlos_lab.cli import main
 from nlos_lab.geometry import default_setup, fit_time_window
+from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import read_reconstruction
 from nlos_lab.reconstruct.cli import parse_args, run
-from nlos_lab.reconstruct.synthetic import point_scan
-from nlos_lab.scanfile import read_scan, write_scan
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 POINT = np.array([[0.005, -0.004, 0.25]])
 BOX = ["-0.02", "0.02", "-0.02", "0.02", "0.23", "0.27"]
@@ -135,7 +135,7 @@ def test_a_partial_scan_is_reconstructed_with_a_warning_and_recorded_as_partial(
 def test_scan_reaches_the_simulated_camera_named_by_the_environment(tmp_path, monkeypatch):
     """`scan` on a bench description honours $NLOS_SC1_SIM as `devices probe` does (without it, the SC-1
     would be looked for on the USB bus and not found)."""
-    from nlos_lab.benchfile import write_bench_description
+    from nlos_lab.io.benchfile import write_bench_description
     from sim_devices.run_rig import start_rig
     from sim_devices.usb_bridge import ENV_VAR
 

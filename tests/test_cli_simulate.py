@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from nlos_lab.cli import main
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 
 
 def test_simulate_writes_a_readable_scan_and_reports_where(tmp_path, capsys):

@@ -10,8 +10,8 @@ import pytest
 
 from nlos_lab.cli import main
 from nlos_lab.errors import MalformedItemError
-from nlos_lab.scanfile import read_scan
-from nlos_lab.ytal import read_ytal
+from nlos_lab.io.scanfile import read_scan
+from nlos_lab.io.ytal import read_ytal
 
 H_ENUM = {"UNKNOWN": 0, "T_Sx_Sy": 1, "T_Lx_Ly_Sx_Sy": 2, "T_Si": 3, "T_Li_Si": 4}
 

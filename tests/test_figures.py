@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from nlos_lab.cli import main
-from nlos_lab.figures import figure_format, reconstruction_figure, write_figure
 from nlos_lab.geometry import default_setup, fit_time_window
+from nlos_lab.io.figures import figure_format, reconstruction_figure, write_figure
+from nlos_lab.io.scanfile import write_scan
 from nlos_lab.reconstruct import read_reconstruction, write_reconstruction
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.synthetic import point_scan
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 from nlos_lab.reconstruct.world_views import depth_image, max_projections, resample_to_world
-from nlos_lab.scanfile import write_scan
 
 NEAR = np.array([-0.05, 0.03, 0.22])     # left (negative x), up (positive y), nearer the wall
 FAR = np.array([0.04, -0.02, 0.25])      # right, down, farther from the wall
@@ -271,7 +271,7 @@ def test_drawing_leaves_no_global_matplotlib_state(recon_path, tmp_path):
         "import sys, matplotlib\n"
         # reading rcParams["backend"] itself would resolve the backend through pyplot
         "before = {k: matplotlib.rcParams[k] for k in matplotlib.rcParams if k != 'backend'}\n"
-        "from nlos_lab.figures import write_figure\n"
+        "from nlos_lab.io.figures import write_figure\n"
         f"write_figure({str(recon_path)!r}, {str(tmp_path / 'f.png')!r})\n"
         "assert 'matplotlib.pyplot' not in sys.modules, [m for m in sys.modules if 'pyplot' in m]\n"
         "changed = [k for k in before if matplotlib.rcParams[k] != before[k]]\n"

@@ -33,14 +33,14 @@ from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from nlos_lab.benchfile import load_bench_description, write_bench_description
+from nlos_lab.acquisition.protocols import PROTOCOLS_DIR, parse_protocol
 from nlos_lab.errors import NlosLabError
 from nlos_lab.geometry import C_M_PER_S, default_setup
-from nlos_lab.protocols import PROTOCOLS_DIR, parse_protocol
+from nlos_lab.io.benchfile import load_bench_description, write_bench_description
+from nlos_lab.io.scanfile import read_scan, write_scan
+from nlos_lab.io.ytal import read_ytal, write_ytal
 from nlos_lab.scan import CalibrationSpot
-from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.simulate import simulate_scan
-from nlos_lab.ytal import read_ytal, write_ytal
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = int(os.environ.get("NLOS_FUZZ_EXAMPLES", "120"))

@@ -11,7 +11,7 @@ import pytest
 
 from drivers.gd2 import GD2Galvo
 from drivers.probe import probe_galvo
-from nlos_lab.devices import GalvoScanner, NotArmedError
+from nlos_lab.acquisition.devices import GalvoScanner, NotArmedError
 from nlos_lab.errors import (
     DeviceStateError,
     InterlockError,

@@ -13,7 +13,7 @@ import pytest
 import serial
 
 from drivers.gd2 import GD2Galvo
-from nlos_lab.devices import GalvoResetError
+from nlos_lab.acquisition.devices import GalvoResetError
 from nlos_lab.errors import (
     DeviceDisconnectedError,
     DeviceProtocolError,

@@ -16,7 +16,7 @@ import pytest
 
 from drivers import gd2_protocol as proto
 from drivers.gd2 import GD2Galvo
-from nlos_lab.devices import GalvoCommandError, GalvoResetError, NotArmedError
+from nlos_lab.acquisition.devices import GalvoCommandError, GalvoResetError, NotArmedError
 from nlos_lab.errors import (
     DeviceNotFoundError,
     DeviceProtocolError,

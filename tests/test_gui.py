@@ -4,7 +4,7 @@ simulated devices), pause/resume/abort, faults and errors shown in the window, t
 import numpy as np
 import pytest
 
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 from ui.app import make_window
 
 pytest.importorskip("pytestqt")
@@ -151,8 +151,8 @@ def test_an_invalid_protocol_file_is_shown_in_the_window_without_a_traceback(qtb
 
 def nominal_bench_file(path, n_pixels=672, n_bins=512):
     """A bench description of the paper's nominal bench (what a real session must now be given explicitly)."""
-    from nlos_lab.benchfile import write_bench_description
     from nlos_lab.geometry import default_setup
+    from nlos_lab.io.benchfile import write_bench_description
     from nlos_lab.noise import default_calibration_spot
 
     setup = default_setup(n_pixels=n_pixels, n_bins=n_bins)
@@ -276,7 +276,7 @@ def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, windo
     """The "real devices" path: the GD-2 driver on the rig's pseudo-terminal, the SC-1 driver through the
     camera bridge named by $NLOS_SC1_SIM (as `nlos-lab sim-devices` serves them), the bench geometry from a
     scan file of the same bench; then a dry run of a protocol on it."""
-    from nlos_lab.scanfile import write_scan
+    from nlos_lab.io.scanfile import write_scan
     from nlos_lab.scenes import make_scene
     from nlos_lab.simulate import simulate_scan
     from sim_devices.run_rig import start_rig

@@ -4,9 +4,9 @@ File → Resume partial scan finishes a partial file with the scene and seed it 
 
 import pytest
 
-from nlos_lab.protocols import parse_protocol
-from nlos_lab.scanfile import read_scan
-from nlos_lab.sequencer import ScanRunner
+from nlos_lab.acquisition.protocols import parse_protocol
+from nlos_lab.acquisition.sequencer import ScanRunner
+from nlos_lab.io.scanfile import read_scan
 
 pytest.importorskip("pytestqt")
 WAIT_MS = 60_000

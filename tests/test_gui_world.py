@@ -8,8 +8,8 @@ import threading
 import numpy as np
 import pytest
 
+from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
-from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.scenes import LETTERS_DEPTH_M, LETTERS_X_M, make_scene
 from nlos_lab.simulate import simulate_scan
 

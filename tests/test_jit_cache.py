@@ -43,7 +43,7 @@ def test_the_sources_are_hashed_once_per_process(tmp_path):
             "calls = []\n"
             "key = j.sources_key\n"
             "j.sources_key = lambda root: calls.append(root) or key(root)\n"
-            "import nlos_lab.forward, nlos_lab.reconstruct.kernel, nlos_lab.reconstruct.window_kernel\n"
+            "import nlos_lab.forward, nlos_lab.reconstruct.kernels.gather, nlos_lab.reconstruct.kernels.window\n"
             "import nlos_lab.reconstruct.fk\n"
             "print(len(calls), j.configure() == j.configure())\n")
     out = subprocess.run([sys.executable, "-c", code], env=_env_without_cache_dir(tmp_path), capture_output=True,
@@ -54,7 +54,7 @@ def test_the_sources_are_hashed_once_per_process(tmp_path):
 def test_importing_the_package_and_a_file_reader_has_no_side_effects(tmp_path):
     """``import nlos_lab`` and reading scan files neither hash the sources nor touch any cache: no
     NUMBA_CACHE_DIR is set, no cache directory is created, numba is not even imported."""
-    code = ("import os, sys, nlos_lab, nlos_lab.scanfile; "
+    code = ("import os, sys, nlos_lab, nlos_lab.io.scanfile; "
             "print(os.environ.get('NUMBA_CACHE_DIR'), 'numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], env=_env_without_cache_dir(tmp_path), capture_output=True,
                          text=True, check=True)

@@ -24,8 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("nlos_lab", "drivers", "sim_devices", "ui")
 COMPOSITION_ROOT = "nlos_lab.app"
 CORE_FORBIDDEN = ("drivers", "sim_devices", "ui", COMPOSITION_ROOT, "PySide6", "pyqtgraph", "serial", "usb")
-SHIMS = {"nlos_lab.cli", "nlos_lab.scripting"}
-"""Old public paths kept for users and scripts; they may import ``nlos_lab.app`` and do nothing else."""
+SHIMS = {"nlos_lab.cli": "nlos_lab.app.cli", "nlos_lab.scripting": "nlos_lab.app.scripting",
+         **{f"nlos_lab.{old}": f"nlos_lab.{new}" for old, new in (
+             ("scanfile", "io.scanfile"), ("ytal", "io.ytal"), ("benchfile", "io.benchfile"),
+             ("hpdta_img", "io.hpdta_img"), ("figures", "io.figures"), ("devices", "acquisition.devices"),
+             ("protocols", "acquisition.protocols"), ("sequencer", "acquisition.sequencer"),
+             ("calibration", "acquisition.calibration"), ("live", "reconstruct.live"),
+             ("sweep", "reconstruct.sweep"))}}
+"""Old public paths kept for users and scripts, each with the module it now lives in: a shim imports that
+module (the first two reach into ``nlos_lab.app``) and does nothing else."""
 APART = tuple((a, b) for a in ("drivers", "sim_devices")
               for b in ("drivers", "sim_devices", "ui", COMPOSITION_ROOT) if a != b)
 """Drivers and simulators never import each other, nor the window or the composition root that wires them."""
@@ -126,10 +133,11 @@ def layer_violations(root: Path) -> list[str]:
     """Rules 1 and 2: one line per offending import, ``path:line: what (rule)``."""
     known = modules(root)
     out = []
-    for imp in imports(root):
+    found = imports(root)
+    for imp in found:
         where = f"{known[imp.module].relative_to(root)}:{imp.line}: {imp.module} imports {imp.target}"
         if _within(imp.module, "nlos_lab") and not _within(imp.module, COMPOSITION_ROOT):
-            if imp.module in SHIMS and _within(imp.target, COMPOSITION_ROOT):
+            if imp.module in SHIMS and _within(imp.target, SHIMS[imp.module]):
                 continue
             bad = [f for f in CORE_FORBIDDEN if _within(imp.target, f)]
             if bad:
@@ -137,10 +145,15 @@ def layer_violations(root: Path) -> list[str]:
         for a, b in APART:
             if _within(imp.module, a) and _within(imp.target, b):
                 out.append(f"{where} ({a} never imports {b})")
-    for shim in sorted(SHIMS & known.keys()):
+    for shim in sorted(SHIMS.keys() & known.keys()):
         if not _is_reexport_only(known[shim]):
             out.append(f"{known[shim].relative_to(root)}: the shim {shim} holds more than re-exports of "
-                       f"{COMPOSITION_ROOT}")
+                       f"{SHIMS[shim]}")
+        others = [i for i in found if i.module == shim and not _within(i.target, SHIMS[shim])
+                  and any(_within(i.target, pkg) for pkg in PACKAGES)]
+        for imp in others:
+            out.append(f"{known[shim].relative_to(root)}:{imp.line}: the shim {shim} imports {imp.target}, "
+                       f"not its new home {SHIMS[shim]}")
     return list(dict.fromkeys(out))      # one line per import statement, however many names it takes
 
 
@@ -238,11 +251,12 @@ def test_the_core_reaching_qt_the_transports_or_the_composition_root_is_reported
     _append(root / "nlos_lab" / "scan.py", "\nimport serial  # noqa\n")
     _append(root / "nlos_lab" / "reconstruct" / "grid.py",
             "\n\ndef _planted():\n    import importlib\n\n    return importlib.import_module('PySide6.QtCore')\n")
-    _append(root / "nlos_lab" / "sequencer.py", "\n\ndef _planted():\n    from .app import bench\n\n    return bench\n")
+    _append(root / "nlos_lab" / "acquisition" / "sequencer.py",
+            "\n\ndef _planted():\n    from ..app import bench\n\n    return bench\n")
     found = "\n".join(layer_violations(root))
     assert "nlos_lab/scan.py" in found and "imports serial" in found
     assert "nlos_lab/reconstruct/grid.py" in found and "imports PySide6.QtCore" in found
-    assert "nlos_lab/sequencer.py" in found and "imports nlos_lab.app.bench" in found
+    assert "nlos_lab/acquisition/sequencer.py" in found and "imports nlos_lab.app.bench" in found
 
 
 def test_a_driver_importing_a_simulator_and_back_is_reported(tmp_path):
@@ -264,7 +278,16 @@ def test_a_shim_that_grows_code_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
     _append(root / "nlos_lab" / "scripting.py", "\n\ndef helper():\n    return 1\n")
     assert layer_violations(root) == [
-        "nlos_lab/scripting.py: the shim nlos_lab.scripting holds more than re-exports of nlos_lab.app"]
+        "nlos_lab/scripting.py: the shim nlos_lab.scripting holds more than re-exports of nlos_lab.app.scripting"]
+
+
+def test_a_moved_module_shim_that_imports_elsewhere_or_grows_code_is_reported(tmp_path):
+    root = _copy_tree(tmp_path)
+    _append(root / "nlos_lab" / "scanfile.py", "\nfrom nlos_lab.io.ytal import load_ytal\nVERSION = 1\n")
+    assert layer_violations(root) == [
+        "nlos_lab/scanfile.py: the shim nlos_lab.scanfile holds more than re-exports of nlos_lab.io.scanfile",
+        "nlos_lab/scanfile.py:5: the shim nlos_lab.scanfile imports nlos_lab.io.ytal, not its new home "
+        "nlos_lab.io.scanfile"]
 
 
 def test_an_import_circle_is_reported(tmp_path):
@@ -272,7 +295,7 @@ def test_an_import_circle_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
     _append(root / "nlos_lab" / "geometry.py", "\nfrom nlos_lab import scanfile  # noqa\n")
     found = circles(import_graph(root))
-    assert len(found) == 1 and {"nlos_lab.geometry", "nlos_lab.scanfile"} <= set(found[0])
+    assert len(found) == 1 and {"nlos_lab.geometry", "nlos_lab.io.scanfile"} <= set(found[0])
     # the same import inside a function runs only when called: not a circle at import time
     root2 = tmp_path / "lazy"
     root2.mkdir()

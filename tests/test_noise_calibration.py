@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nlos_lab.calibration import measure_spot
+from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.geometry import default_setup
 from nlos_lab.noise import SATURATION_COUNTS, NoiseModel, calibration_spot_image, default_calibration_spot
 

@@ -7,9 +7,9 @@ import pytest
 
 from nlos_lab import scripting
 from nlos_lab.app.bench import SimBench, open_bench, real_geometry
-from nlos_lab.benchfile import write_bench_description
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup
+from nlos_lab.io.benchfile import write_bench_description
 from nlos_lab.noise import default_calibration_spot
 
 

@@ -6,8 +6,8 @@ import pytest
 
 from nlos_lab.errors import MalformedItemError, MissingItemError, ScanFileError
 from nlos_lab.geometry import Setup, TimeWindow, default_setup
+from nlos_lab.io.scanfile import ScanWriter, read_scan, write_scan
 from nlos_lab.scan import Scan
-from nlos_lab.scanfile import ScanWriter, read_scan, write_scan
 
 
 def _paired_scan(n=5, t=32, dtype=np.uint16, background=False) -> Scan:

@@ -3,8 +3,8 @@ carry control characters in names; each refusal is one ProtocolFileError line na
 
 import pytest
 
+from nlos_lab.acquisition.protocols import MAX_EXPLICIT_SPOTS, load_protocol, parse_protocol
 from nlos_lab.errors import ProtocolFileError
-from nlos_lab.protocols import MAX_EXPLICIT_SPOTS, load_protocol, parse_protocol
 
 BASE = '''name = "t"
 [scan]

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from nlos_lab.acquisition.protocols import PROTOCOLS_DIR, load_protocol, parse_protocol
 from nlos_lab.errors import ProtocolFileError
-from nlos_lab.protocols import PROTOCOLS_DIR, load_protocol, parse_protocol
 
 MINIMAL = """
 name = "t"

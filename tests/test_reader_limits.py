@@ -14,13 +14,13 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.benchfile import load_bench_description, write_bench_description
 from nlos_lab.errors import InvalidParameterError, MalformedItemError, NlosLabError, ReconstructionError
 from nlos_lab.geometry import TimeWindow, default_setup
+from nlos_lab.io.benchfile import load_bench_description, write_bench_description
+from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
 from nlos_lab.saturation import REFUSE_SHARE, WARN_SHARE, saturated_share, saturation_report, saturation_warning
 from nlos_lab.scan import CalibrationSpot
-from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.simulate import simulate_scan
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -107,7 +107,7 @@ def test_a_declared_size_with_no_data_is_refused_without_allocating_it(path):
 
 def test_acquired_positions_whose_images_were_never_stored_are_refused(tmp_path, scan):
     """A file marking positions acquired whose image chunks do not exist would read back as zeros."""
-    from nlos_lab.scanfile import ScanWriter
+    from nlos_lab.io.scanfile import ScanWriter
 
     with ScanWriter.create(tmp_path / "s.h5", scan.setup, swmr=False) as w:
         w.write_position(0, scan.images[0])
@@ -120,7 +120,7 @@ def test_acquired_positions_whose_images_were_never_stored_are_refused(tmp_path,
 def test_the_writer_refuses_a_setup_its_reader_would_refuse(tmp_path, scan):
     """A scan recorded into a file the reader then refuses would be lost: refused before the file exists."""
     from nlos_lab.errors import ScanFileError
-    from nlos_lab.scanfile import ScanWriter
+    from nlos_lab.io.scanfile import ScanWriter
 
     setup = scan.setup.with_window(TimeWindow(scan.setup.time_start_s, 1e-22, scan.setup.n_bins))
     with pytest.raises(ScanFileError, match="time_bin_s = 1e-22") as err:
@@ -312,7 +312,7 @@ def test_kernel_guard_in_a_child_process_survives_every_kernel(tmp_path):
         from nlos_lab.geometry import TimeWindow, default_setup
         from nlos_lab.reconstruct.backprojection import Backprojector
         from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-        from nlos_lab.reconstruct.simd import avx512_available
+        from nlos_lab.reconstruct.kernels.simd import avx512_available
         from nlos_lab.errors import ReconstructionError
         import numpy as np
         s = default_setup(n_positions=2, n_pixels=16, n_bins=64)

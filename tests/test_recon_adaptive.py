@@ -20,7 +20,7 @@ from nlos_lab.reconstruct.adaptive import (
     trusted,
 )
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import all_tiles
+from nlos_lab.reconstruct.kernels.gather import all_tiles
 from nlos_lab.reconstruct.prepared import PreparedScan
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 from nlos_lab.simulate import simulate_scan

@@ -1,4 +1,4 @@
-"""The optional CUDA kernel (nlos_lab.reconstruct.cuda_kernel) against the slow reference.
+"""The optional CUDA kernel (nlos_lab.reconstruct.kernels.cuda) against the slow reference.
 
 Run in numba's CUDA simulator (``NUMBA_ENABLE_CUDASIM=1``, which must be set before numba is imported, so
 in a child process): it executes the kernel's Python body thread by thread, so the cases are tiny. It
@@ -20,9 +20,9 @@ CHILD = r"""
 import json, sys
 import numpy as np
 from nlos_lab.geometry import default_setup, fit_time_window
-from nlos_lab.reconstruct import cuda_kernel
+from nlos_lab.reconstruct.kernels import cuda as cuda_kernel
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.reference import reference_backprojection
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
 
 alpha, n_pos = float(sys.argv[1]), int(sys.argv[2])
 cuda_kernel.MAX_LASERS = int(sys.argv[3])      # the simulator reads it when the kernel runs

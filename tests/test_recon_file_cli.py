@@ -8,12 +8,12 @@ import pytest
 
 from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error
 from nlos_lab.geometry import default_setup, fit_time_window
+from nlos_lab.io.scanfile import write_scan
 from nlos_lab.reconstruct import ReconParams, read_reconstruction, reconstruct, write_reconstruction
 from nlos_lab.reconstruct.cli import parse_args, run
-from nlos_lab.reconstruct.kernel import selected_kernel
+from nlos_lab.reconstruct.kernels.gather import selected_kernel
 from nlos_lab.reconstruct.ply import read_ply, write_ply
-from nlos_lab.reconstruct.synthetic import point_scan
-from nlos_lab.scanfile import write_scan
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 POINT = np.array([[0.005, -0.004, 0.25]])
 BOX = ["-0.02", "0.02", "-0.02", "0.02", "0.23", "0.27"]

@@ -17,9 +17,9 @@ from nlos_lab.errors import MemoryBudgetError, ReconstructionError
 from nlos_lab.forward import render_expected
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup
 from nlos_lab.reconstruct import fk, preset, reconstruct
-from nlos_lab.reconstruct.fk_reference import reference_migrate, reference_wave_at_wall
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.params import ReconParams
+from nlos_lab.reconstruct.testing.fk_reference import reference_migrate, reference_wave_at_wall
 from nlos_lab.scan import Scan
 from nlos_lab.scenes import LETTERS_DEPTH_M, letters_iti, patch
 

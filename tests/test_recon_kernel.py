@@ -1,4 +1,4 @@
-"""The numba backprojection kernel against the slow reference (nlos_lab.reconstruct.reference).
+"""The numba backprojection kernel against the slow reference (nlos_lab.reconstruct.testing.reference).
 
 Agreement is to float32 precision: the kernel keeps fractional bin positions in float32 (≈1e-4 bin at
 the window's far end) and sums pixels in float32, the reference is float64 throughout.
@@ -11,8 +11,8 @@ from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.reconstruct.backprojection import Backprojector, backproject_scan
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.measurements import downsample_time, pixel_groups
-from nlos_lab.reconstruct.reference import reference_backprojection
-from nlos_lab.reconstruct.synthetic import point_images, point_scan
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
+from nlos_lab.reconstruct.testing.synthetic import point_images, point_scan
 from nlos_lab.scan import CalibrationSpot, Scan
 
 pytestmark = pytest.mark.usefixtures("each_kernel")   # every test on each kernel (conftest)

@@ -7,8 +7,8 @@ checked also where the window kernel exists.
 import pytest
 
 from nlos_lab.errors import InvalidParameterError
-from nlos_lab.reconstruct import kernel as K
-from nlos_lab.reconstruct import simd
+from nlos_lab.reconstruct.kernels import gather as K
+from nlos_lab.reconstruct.kernels import simd
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ from nlos_lab.errors import MemoryBudgetError
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.reconstruct import preset, reconstruct
 from nlos_lab.reconstruct.memory import KERNEL_SCRATCH_BYTES, available_bytes, pass_estimate, prepared_bytes
-from nlos_lab.reconstruct.synthetic import point_scan
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 BOX = (-0.06, 0.06, -0.06, 0.06, 0.2, 0.3)
 POINTS = np.array([[0.0, 0.0, 0.25], [0.02, 0.01, 0.24]])

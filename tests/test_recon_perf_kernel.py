@@ -13,7 +13,7 @@ from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.reconstruct.backprojection import Backprojector
 from nlos_lab.reconstruct.coarse import path_ranges, reachable_mask, window_path_range
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-from nlos_lab.reconstruct.kernel import (
+from nlos_lab.reconstruct.kernels.gather import (
     PAD_FRONT,
     pad_images,
     time_major_from_padded,
@@ -23,7 +23,7 @@ from nlos_lab.reconstruct.kernel import (
 )
 from nlos_lab.reconstruct.measurements import downsample_time, pixel_groups
 from nlos_lab.reconstruct.prepared import PreparedScan
-from nlos_lab.reconstruct.reference import reference_backprojection
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
 from nlos_lab.scan import CalibrationSpot, Scan
 
 

@@ -10,8 +10,8 @@ from nlos_lab.reconstruct import ReconParams, preset, reconstruct
 from nlos_lab.reconstruct import cli as reconstruct_cli
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.phasor import PhasorBackprojector, PhasorPulse, filter_transients, phasor_pulse
-from nlos_lab.reconstruct.reference import reference_backprojection
-from nlos_lab.reconstruct.synthetic import point_scan
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 from nlos_lab.scenes import patch
 from nlos_lab.simulate import simulate_scan
 
@@ -110,8 +110,8 @@ def test_patch_is_found_at_its_depth_and_the_file_records_the_pulse(tmp_path, ca
     """The 2 cm patch at 25 cm (forward model, noise; 24 positions × 168 pixels) by ``--method phasor``
     from the command line: the median depth of its surface points is within one fine voxel (3 mm) of
     25 cm, and ``parameters`` records the method and the pulse used."""
+    from nlos_lab.io.scanfile import write_scan
     from nlos_lab.reconstruct.recfile import read_reconstruction
-    from nlos_lab.scanfile import write_scan
 
     scan = simulate_scan(patch(), default_setup(n_positions=24, n_pixels=168), seed=1)
     src = tmp_path / "scan.h5"
@@ -148,7 +148,7 @@ def test_preset_balanced_phasor_on_a_paired_capture():
     point = np.array([0.0, 0.0, 0.25])
     d = setup.path_lengths(point).diagonal()
     setup = setup.with_window(TimeWindow(d.min() / C_M_PER_S - 40 * 4e-12, 4e-12, 256))
-    from nlos_lab.reconstruct.synthetic import point_images
+    from nlos_lab.reconstruct.testing.synthetic import point_images
     full = point_images(setup, [point])
     images = np.stack([full[i, i][None, :] for i in range(len(spots))]).astype(np.float32)
     scan = Scan(setup=setup, images=images, acquired=np.ones(len(spots), bool), jitter_s=np.zeros(len(spots)),
@@ -162,7 +162,7 @@ def test_preset_balanced_phasor_on_a_paired_capture():
 def test_live_phasor_position_by_position_equals_batch():
     """The live worker accumulates the complex volume as positions arrive (any order): its final |V|
     equals the batch pipeline's phasor heatmap on the same grid; f-k has no live form and is refused."""
-    from nlos_lab.live import LiveReconstruction
+    from nlos_lab.reconstruct.live import LiveReconstruction
 
     scan, grid = small_case()
     params = ReconParams(method="phasor", wavelength_m=0.008, pixel_factor=1)

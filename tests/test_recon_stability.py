@@ -14,9 +14,9 @@ from nlos_lab.reconstruct.backprojection import Backprojector
 from nlos_lab.reconstruct.filters import confidence, second_derivative_w
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.measurements import NonFiniteDataError
-from nlos_lab.reconstruct.reference import reference_backprojection
 from nlos_lab.reconstruct.surfaces import extract_surface
-from nlos_lab.reconstruct.synthetic import point_scan
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 from nlos_lab.scan import Scan
 
 pytestmark = pytest.mark.usefixtures("each_kernel")   # every test on each kernel (conftest)

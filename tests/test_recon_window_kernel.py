@@ -13,12 +13,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
-from nlos_lab.reconstruct import kernel as K
-from nlos_lab.reconstruct import kernel_front as F
-from nlos_lab.reconstruct import window_kernel as W
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.reference import reference_backprojection
-from nlos_lab.reconstruct.simd import avx512_available
+from nlos_lab.reconstruct.kernels import gather as K
+from nlos_lab.reconstruct.kernels import selection as F
+from nlos_lab.reconstruct.kernels import window as W
+from nlos_lab.reconstruct.kernels.simd import avx512_available
+from nlos_lab.reconstruct.testing.reference import reference_backprojection
 
 pytestmark = pytest.mark.skipif(not avx512_available(), reason="the window kernel needs a CPU with AVX-512F")
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.remoteex import RemoteExCamera
-from nlos_lab.devices import (
+from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraValueRefusedError,
     FrameTransferError,

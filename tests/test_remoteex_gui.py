@@ -8,8 +8,8 @@ from sim_devices.serve import start_galvo_servers
 
 
 def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):
-    from nlos_lab.benchfile import write_bench_description
     from nlos_lab.geometry import default_setup
+    from nlos_lab.io.benchfile import write_bench_description
     from nlos_lab.noise import default_calibration_spot
 
     setup = default_setup(n_pixels=32, n_bins=64)

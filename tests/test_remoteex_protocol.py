@@ -17,7 +17,13 @@ import pytest
 
 from drivers import remoteex_protocol as proto
 from drivers.remoteex import RemoteExCamera, parse_address
-from nlos_lab.devices import CameraBusyError, CameraSettings, CameraValueRefusedError, TriggerMode, UnknownRequestError
+from nlos_lab.acquisition.devices import (
+    CameraBusyError,
+    CameraSettings,
+    CameraValueRefusedError,
+    TriggerMode,
+    UnknownRequestError,
+)
 from nlos_lab.errors import DeviceProtocolError, InvalidParameterError
 
 P, T = 8, 6          # pixels (a row on the wire), time rows

@@ -20,13 +20,13 @@ import pytest
 
 from drivers.gd2 import GD2Galvo
 from drivers.remoteex import RemoteExCamera
-from nlos_lab.protocols import parse_protocol
+from nlos_lab.acquisition.protocols import parse_protocol
+from nlos_lab.acquisition.sequencer import Bench, ScanRunner
+from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import read_reconstruction
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
 from nlos_lab.scan import GroundTruth
-from nlos_lab.scanfile import read_scan
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
-from nlos_lab.sequencer import Bench, ScanRunner
 from sim_devices.gd2 import SimGD2
 from sim_devices.remoteex import SimRemoteEx, scaling_table_s
 from sim_devices.rig import Rig

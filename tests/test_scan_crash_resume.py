@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 
 PROTOCOL = """
 name = "crash"

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 
 PROTOCOL = """
 name = "full"

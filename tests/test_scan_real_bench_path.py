@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 
 PROTOCOL = """
 name = "remote"

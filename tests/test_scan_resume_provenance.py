@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from drivers.gd2 import GD2Galvo
+from nlos_lab.acquisition.protocols import parse_protocol
+from nlos_lab.acquisition.sequencer import ScanRunner, read_resume_info
 from nlos_lab.app.bench import open_sim_bench
 from nlos_lab.cli import main
 from nlos_lab.errors import SequencerError
 from nlos_lab.geometry import default_setup
-from nlos_lab.protocols import parse_protocol
-from nlos_lab.scanfile import open_scan_file, read_scan, write_scan
-from nlos_lab.sequencer import ScanRunner, read_resume_info
+from nlos_lab.io.scanfile import open_scan_file, read_scan, write_scan
 from nlos_lab.simulate import simulate_scan
 
 PROTOCOL = """
@@ -139,7 +139,7 @@ def test_failure_before_the_file_is_reopened_reports_what_the_file_holds(partial
 def test_a_resume_that_fails_before_writing_says_the_file_is_unchanged(partial, capsys):
     """The same on the command line: another writer holds the file, so the resume fails before its first
     write; the message gives the 2 positions the file still holds, not 0."""
-    from nlos_lab.scanfile import _release, _writer_lock
+    from nlos_lab.io.scanfile import _release, _writer_lock
 
     lock = _writer_lock(partial)
     try:
@@ -154,7 +154,7 @@ def test_a_resume_that_fails_before_writing_says_the_file_is_unchanged(partial, 
 
 
 def test_a_new_scan_that_fails_before_creating_its_file_says_nothing_was_written(tmp_path, capsys):
-    from nlos_lab.benchfile import write_bench_description
+    from nlos_lab.io.benchfile import write_bench_description
     from sim_devices.rig import Rig
 
     rig = Rig("patch")

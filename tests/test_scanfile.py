@@ -6,8 +6,8 @@ import pytest
 
 from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error, ScanFileError
 from nlos_lab.geometry import default_setup
+from nlos_lab.io.scanfile import ScanWriter, read_scan, write_scan
 from nlos_lab.noise import NoiseModel
-from nlos_lab.scanfile import ScanWriter, read_scan, write_scan
 from nlos_lab.simulate import simulate_scan
 
 

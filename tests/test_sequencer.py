@@ -11,11 +11,11 @@ import h5py
 import numpy as np
 import pytest
 
+from nlos_lab.acquisition.calibration import measure_spot
+from nlos_lab.acquisition.protocols import parse_protocol
+from nlos_lab.acquisition.sequencer import ScanRunner, dry_run
 from nlos_lab.app.bench import open_sim_bench
-from nlos_lab.calibration import measure_spot
-from nlos_lab.protocols import parse_protocol
-from nlos_lab.scanfile import read_scan
-from nlos_lab.sequencer import ScanRunner, dry_run
+from nlos_lab.io.scanfile import read_scan
 
 PROTOCOL = """
 name = "hil"

@@ -5,13 +5,13 @@ checks → crash-safe file."""
 import numpy as np
 import pytest
 
+from nlos_lab.acquisition.protocols import parse_protocol
+from nlos_lab.acquisition.sequencer import ScanRunner
 from nlos_lab.app.bench import open_sim_bench
-from nlos_lab.protocols import parse_protocol
+from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import preset, reconstruct
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
-from nlos_lab.scanfile import read_scan
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
-from nlos_lab.sequencer import ScanRunner
 
 # 30 positions in 4 lines (the default bench pattern), 336 pixels: the size of the reconstruction issue's
 # letters test, so the same accuracy applies; the camera's 1 ns sweep has 512 rows of ~1.95 ps.

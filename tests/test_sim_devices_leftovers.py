@@ -13,7 +13,7 @@ import h5py
 import pytest
 
 from nlos_lab.cli import main
-from nlos_lab.scanfile import read_scan
+from nlos_lab.io.scanfile import read_scan
 from sim_devices.serve import LINK_DIR_PREFIX, OWNER_FILE, UNOWNED_GRACE_S, remove_stale_link_folders
 
 PROTOCOL = """

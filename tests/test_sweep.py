@@ -22,9 +22,9 @@ import pytest
 from nlos_lab.cli import main
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup, fit_time_window
-from nlos_lab.reconstruct.synthetic import point_scan
-from nlos_lab.scanfile import write_scan
-from nlos_lab.sweep import make_tasks, read_rows, scan_names, split_values
+from nlos_lab.io.scanfile import write_scan
+from nlos_lab.reconstruct.sweep import make_tasks, read_rows, scan_names, split_values
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 pytestmark = [
     # distributed's own shutdown chatter (sockets and subprocess pipes it closes late) is not ours to fix

@@ -15,12 +15,12 @@ import pytest
 
 from nlos_lab.app import cli_convert
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
+from nlos_lab.io.ytal import load_capture
 from nlos_lab.reconstruct import cli as reconstruct_cli
 from nlos_lab.reconstruct import preset, reconstruct
 from nlos_lab.reconstruct.paired import render_paired
 from nlos_lab.reconstruct.recfile import read_reconstruction
 from nlos_lab.scenes import patch
-from nlos_lab.ytal import load_capture
 
 BIN_S = 4e-12
 LASER_XYZ = np.array([0.1, 0.0, 0.6])

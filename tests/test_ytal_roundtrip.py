@@ -8,12 +8,12 @@ import pytest
 
 from nlos_lab.app import cli_convert
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup
-from nlos_lab.reconstruct.synthetic import point_scan
+from nlos_lab.io.scanfile import read_scan, write_scan
+from nlos_lab.io.ytal import read_ytal, write_ytal
+from nlos_lab.reconstruct.testing.synthetic import point_scan
 from nlos_lab.scan import Scan
-from nlos_lab.scanfile import read_scan, write_scan
 from nlos_lab.scenes import make_scene
 from nlos_lab.simulate import simulate_scan
-from nlos_lab.ytal import read_ytal, write_ytal
 
 # the fields of y-tal's capture data: a y-tal reader refuses any other top-level item
 YTAL_FIELDS = {"H", "H_format", "sensor_xyz", "sensor_grid_xyz", "sensor_grid_normals", "sensor_grid_format",

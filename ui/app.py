@@ -17,7 +17,7 @@ def make_window(*, sim: bool = False, scene: str | None = None, seed: int = 0, p
     from ui.main_window import MainWindow
 
     if protocol and scene:
-        from nlos_lab.protocols import load_protocol
+        from nlos_lab.acquisition.protocols import load_protocol
 
         try:
             named = load_protocol(protocol).scene

@@ -18,7 +18,7 @@ from ui.session import background_priority
 class LoadedScan:
     path: Path
     scan: object                 # nlos_lab.scan.Scan
-    snapshot: object = None      # nlos_lab.live.LiveSnapshot of the acquired positions (coarse grid)
+    snapshot: object = None      # nlos_lab.reconstruct.live.LiveSnapshot of the acquired positions (coarse grid)
 
 
 @dataclass
@@ -31,13 +31,13 @@ class LoadedReconstruction:
 
 def load_scan(path, *, reconstruct: bool = True, params=None) -> LoadedScan:
     """Read a scan file; with ``reconstruct``, backproject its acquired positions on the coarse grid."""
-    from nlos_lab.scanfile import read_scan
+    from nlos_lab.io.scanfile import read_scan
 
     path = Path(path)
     scan = read_scan(path)
     snap = None
     if reconstruct and scan.acquired.any():
-        from nlos_lab.live import LiveReconstruction
+        from nlos_lab.reconstruct.live import LiveReconstruction
 
         live = LiveReconstruction(scan.setup, usable_pixels=scan.usable_pixels(), params=params,
                                   min_interval_s=1e9)

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from nlos_lab.acquisition.protocols import Protocol, load_protocol
 from nlos_lab.errors import NlosLabError
-from nlos_lab.protocols import Protocol, load_protocol
 from nlos_lab.saturation import saturated_share
 from ui.errors import ErrorReport, describe_error
 from ui.files import FileLoader, LoadedReconstruction, LoadedScan
@@ -359,7 +359,7 @@ class MainWindow(QtWidgets.QMainWindow):
         """Finish the partial scan file ``path`` as ``nlos-lab scan --resume`` does: with the protocol stored in
         it and, for a simulated scan, on the simulated rig it was started on (its recorded scene, seed and rig;
         the window connects, or reconnects, to that rig first). A real-bench file needs its real devices."""
-        from nlos_lab.sequencer import check_same_bench, read_resume_info
+        from nlos_lab.acquisition.sequencer import check_same_bench, read_resume_info
 
         title = "Scan not resumed"
         if self.session.scan_running:
@@ -748,9 +748,9 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     def _figure_function(self):
-        """The figure writer of ``nlos_lab.figures``, when the installation has it."""
+        """The figure writer of ``nlos_lab.io.figures``, when the installation has it."""
         try:
-            from nlos_lab import figures
+            from nlos_lab.io import figures
         except ImportError:
             return None
         return getattr(figures, "write_figure", None)
@@ -763,7 +763,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.export_figure(path, overwrite=True)
 
     def export_figure(self, path, *, overwrite: bool = False) -> bool:
-        """Write the shown reconstruction as the publication figure of ``nlos-lab plot`` (nlos_lab.figures:
+        """Write the shown reconstruction as the publication figure of ``nlos-lab plot`` (nlos_lab.io.figures:
         world-frame mm, scale and colour bars; .png, .svg or .pdf); without that module, the reconstruction
         view's image."""
         write_figure = self._figure_function()

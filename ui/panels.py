@@ -14,7 +14,7 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
-from nlos_lab.protocols import PROTOCOLS_DIR, Protocol
+from nlos_lab.acquisition.protocols import PROTOCOLS_DIR, Protocol
 from ui.errors import ErrorReport
 from ui.session import SCENES, DeviceInfo, DeviceStatus
 

@@ -106,9 +106,9 @@ class FinalReconstruction(QtCore.QObject):
 
         def work():
             background_priority()
+            from nlos_lab.io.scanfile import read_scan
             from nlos_lab.reconstruct import preset as preset_params
             from nlos_lab.reconstruct import reconstruct, write_reconstruction
-            from nlos_lab.scanfile import read_scan
 
             try:
                 params = preset_params(preset)

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from PySide6 import QtWidgets
 
-    from nlos_lab.protocols import load_protocol
+    from nlos_lab.acquisition.protocols import load_protocol
     from ui.app import make_window
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])

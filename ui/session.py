@@ -6,9 +6,9 @@ which the window connects with ``Qt.QueuedConnection`` so that its slots run in 
 thread therefore never waits on acquisition or reconstruction.
 
 * device operations (connect, disconnect, status, dry run) run one at a time on a short-lived thread;
-* the scan runs :class:`nlos_lab.sequencer.ScanRunner` on its own thread (``stop_when_paused=False``:
+* the scan runs :class:`nlos_lab.acquisition.sequencer.ScanRunner` on its own thread (``stop_when_paused=False``:
   a paused scan waits in its thread for :meth:`resume` or :meth:`abort`);
-* :class:`nlos_lab.live.LiveReconstruction` owns the reconstruction worker thread; its snapshots are
+* :class:`nlos_lab.reconstruct.live.LiveReconstruction` owns the reconstruction worker thread; its snapshots are
   re-emitted as :attr:`BenchSession.snapshot`.
 """
 
@@ -22,10 +22,10 @@ from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 
+from nlos_lab.acquisition.protocols import Protocol
+from nlos_lab.acquisition.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, dry_run
 from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
-from nlos_lab.protocols import Protocol
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
-from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, dry_run
 from ui.errors import ErrorReport, describe_error
 
 SCENES = tuple(_SCENE_FACTORIES)
@@ -92,12 +92,12 @@ class BenchSession(QObject):
     disconnected = Signal()
     status_read = Signal(object)         # DeviceStatus
     error = Signal(object)               # ErrorReport
-    dry_run_done = Signal(object)        # nlos_lab.sequencer.DryRunReport
+    dry_run_done = Signal(object)        # nlos_lab.acquisition.sequencer.DryRunReport
     busy_changed = Signal(bool)          # a device operation is running
     scan_started = Signal(object)        # ScanInfo (setup filled in)
     scan_event = Signal(object)          # ScanEvent
     scan_finished = Signal(object)       # ScanOutcome, or None when the run crashed (error emitted first)
-    snapshot = Signal(object)            # nlos_lab.live.LiveSnapshot
+    snapshot = Signal(object)            # nlos_lab.reconstruct.live.LiveSnapshot
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -179,8 +179,8 @@ class BenchSession(QObject):
         ``nlos-lab scan --resume FILE --sim`` does) and open the real drivers on it."""
 
         def work():
+            from nlos_lab.acquisition.sequencer import read_resume_info
             from nlos_lab.app.scripting import open_sim_bench_to_resume
-            from nlos_lab.sequencer import read_resume_info
 
             settings = read_resume_info(scan_path).sim_settings()
             bench = open_sim_bench_to_resume(scan_path)
@@ -374,7 +374,7 @@ class BenchSession(QObject):
         self.scan_event.emit(ev)
 
     def _start_live(self, info: ScanInfo) -> None:
-        from nlos_lab.live import LiveReconstruction
+        from nlos_lab.reconstruct.live import LiveReconstruction
 
         setup = info.setup
         try:

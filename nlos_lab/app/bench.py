@@ -11,7 +11,7 @@ Every face of the project opens its bench here: ``nlos-lab scan`` and ``nlos-lab
   ``remoteex://HOST[:PORT]``), the camera reached over the simulated-USB bridge when ``camera_sim``
   (or ``$NLOS_SC1_SIM``) names one;
 * and for a real bench its measured geometry, from exactly one source: a bench description file
-  (``bench_file``, TOML, see :mod:`nlos_lab.benchfile`), an earlier scan file of this bench
+  (``bench_file``, TOML, see :mod:`nlos_lab.io.benchfile`), an earlier scan file of this bench
   (``geometry_scan``), or the values themselves (``geometry``, ``time_origin_s``, ``calibration_spot``).
   A real bench without a geometry source is refused: the devices cannot tell where the wall pixels are,
   and assuming the paper's nominal bench would reconstruct a real scene in the wrong place without a word.
@@ -33,13 +33,13 @@ import numpy as np
 from drivers.cameras import camera_from_address
 from drivers.gd2 import GD2Galvo
 from drivers.sc1 import SC1Camera
+from nlos_lab.acquisition.sequencer import Bench, ResumeInfo, read_resume_info
 from nlos_lab.cli_checks import MAX_SEED
 from nlos_lab.errors import InvalidParameterError, ProtocolFileError, ScanFileError
 from nlos_lab.geometry import Setup
 from nlos_lab.noise import NoiseModel
 from nlos_lab.scan import CalibrationSpot, GroundTruth
 from nlos_lab.scenes import Scene, make_scene
-from nlos_lab.sequencer import Bench, ResumeInfo, read_resume_info
 from sim_devices.gd2 import SimGD2
 from sim_devices.rig import Rig
 from sim_devices.serve import start_galvo_servers
@@ -77,7 +77,7 @@ def open_bench(*, sim: bool = False, scene: Scene | str = "patch", seed: int = 0
     """The bench a scan runs on (devices not yet opened); see the module docstring for the three kinds.
 
     Simulated: ``scene``, ``seed``, ``transport`` ("pty" or "tcp"), ``n_pixels``, ``n_bins``, ``noise``,
-    ``realistic_timing``; ``resume`` (a partial scan file or its :class:`~nlos_lab.sequencer.ResumeInfo`)
+    ``realistic_timing``; ``resume`` (a partial scan file or its :class:`~nlos_lab.acquisition.sequencer.ResumeInfo`)
     rebuilds the rig that file was started on instead. Real: ``galvo``, ``camera``, the camera's transport
     (``camera_backend`` a pyusb backend, else ``camera_sim`` HOST:PORT, else ``$NLOS_SC1_SIM``, else the USB
     bus) and one geometry source (``bench_file``, ``geometry_scan``, or ``geometry`` + ``time_origin_s`` +
@@ -140,7 +140,7 @@ def real_geometry(*, bench_file=None, geometry_scan=None, geometry: Setup | None
     if len(given) > 1:
         raise InvalidParameterError(f"give one source of the bench geometry, not {' and '.join(given)}")
     if bench_file:
-        from nlos_lab.benchfile import load_bench_description
+        from nlos_lab.io.benchfile import load_bench_description
 
         desc = load_bench_description(bench_file)
         return BenchGeometry(desc.geometry, desc.time_origin_s, desc.calibration_spot, desc.dark_counts_per_bin,
@@ -155,8 +155,8 @@ def real_geometry(*, bench_file=None, geometry_scan=None, geometry: Setup | None
 
 def geometry_from_scan(path) -> BenchGeometry:
     """Geometry, calibration spot and time origin of the bench that recorded the scan file ``path``."""
-    from nlos_lab.protocols import parse_protocol
-    from nlos_lab.scanfile import read_scan
+    from nlos_lab.acquisition.protocols import parse_protocol
+    from nlos_lab.io.scanfile import read_scan
 
     scan = read_scan(path)
     if scan.calibration_spot is None:
@@ -187,7 +187,8 @@ def rig_description(n_pixels: int, n_bins: int, noise: NoiseModel) -> str:
 
 
 def open_sim_bench_for(info: ResumeInfo, *, transport: str = "pty", realistic_timing: bool = False) -> SimBench:
-    """The simulated rig a partial scan file was started on (``info``: :class:`nlos_lab.sequencer.ResumeInfo`)."""
+    """The simulated rig a partial scan file was started on (``info``:
+    :class:`nlos_lab.acquisition.sequencer.ResumeInfo`)."""
     st = info.sim_settings()
     noise = None if st["noise"] is None else NoiseModel(**st["noise"])
     return open_sim_bench(st["scene"], seed=st["seed"], transport=transport, n_pixels=st["n_pixels"],

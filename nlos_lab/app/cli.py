@@ -45,9 +45,9 @@ def _add_simulate(sub) -> None:
 
 
 def _run_simulate(args) -> int:
+    from nlos_lab.io.scanfile import write_scan
     from nlos_lab.noise import NoiseModel
     from nlos_lab.progress import ProgressBar
-    from nlos_lab.scanfile import write_scan
     from nlos_lab.scenes import describe_scenes, make_scene
     from nlos_lab.simulate import simulate_scan
 

@@ -50,8 +50,8 @@ def _check_path(path: Path, what: str) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.scanfile import read_scan, write_scan
-    from nlos_lab.ytal import capture_format, read_ytal, write_ytal
+    from nlos_lab.io.scanfile import read_scan, write_scan
+    from nlos_lab.io.ytal import capture_format, read_ytal, write_ytal
 
     src, dst = Path(args.input), Path(args.output)
     tmp = None
@@ -69,8 +69,8 @@ def run(args) -> int:
         # our own reader would refuse is never left behind (and an existing OUT is untouched until then)
         tmp = dst.with_name(f".{dst.name}.converting")
         tmp.unlink(missing_ok=True)
-        if fmt == IMG_SET:          # a TOML manifest of HPD-TA .img streak images (nlos_lab.hpdta_img)
-            from nlos_lab.hpdta_img import import_img_set
+        if fmt == IMG_SET:          # a TOML manifest of HPD-TA .img streak images (nlos_lab.io.hpdta_img)
+            from nlos_lab.io.hpdta_img import import_img_set
 
             scan = import_img_set(src)
             write_scan(tmp, scan)
@@ -80,7 +80,7 @@ def run(args) -> int:
             write_scan(tmp, scan)
             what, reread = "nlos-lab scan file", read_scan
         elif dst.suffix.lower() == ".toml":      # a scan file out as HPD-TA .img files plus their manifest
-            from nlos_lab.hpdta_img import export_img_set, import_img_set
+            from nlos_lab.io.hpdta_img import export_img_set, import_img_set
 
             scan = read_scan(src)
             if not scan.acquired.all():

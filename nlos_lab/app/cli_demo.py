@@ -39,17 +39,17 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from nlos_lab.acquisition.protocols import load_protocol
+    from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.app.bench import open_bench
     from nlos_lab.app.cli_scan import RunnerStopper, file_state, stop_on_signals
-    from nlos_lab.figures import write_figure
-    from nlos_lab.live import LiveReconstruction
+    from nlos_lab.io.figures import write_figure
+    from nlos_lab.io.scanfile import read_scan
     from nlos_lab.progress import ProgressBar
-    from nlos_lab.protocols import load_protocol
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
-    from nlos_lab.reconstruct.kernel import selected_kernel
+    from nlos_lab.reconstruct.kernels.gather import selected_kernel
+    from nlos_lab.reconstruct.live import LiveReconstruction
     from nlos_lab.reconstruct.ply import write_ply
-    from nlos_lab.scanfile import read_scan
-    from nlos_lab.sequencer import ScanRunner
 
     params = preset(args.preset)
     selected_kernel()          # a bad NLOS_KERNEL is refused before the scan, not after it

@@ -1,6 +1,6 @@
 """``nlos-lab plot RECON [--out FILE.png|.svg|.pdf] [--overwrite]``: the figure of a reconstruction file.
 
-The figure (``nlos_lab.figures``) shows the depth map and maximum projections of the confidence volume in
+The figure (``nlos_lab.io.figures``) shows the depth map and maximum projections of the confidence volume in
 world-frame millimetres, with colour bars and a title naming the scan, method, preset and voxel size.
 """
 
@@ -27,7 +27,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.figures import figure_format, figure_path_for, write_figure
+    from nlos_lab.io.figures import figure_format, figure_path_for, write_figure
 
     out = args.out if args.out is not None else figure_path_for(args.recon)
     figure_format(out)                       # a bad extension is refused before the file is read

@@ -53,8 +53,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.protocols import load_protocol
-    from nlos_lab.sequencer import check_same_protocol, read_resume_info
+    from nlos_lab.acquisition.protocols import load_protocol
+    from nlos_lab.acquisition.sequencer import check_same_protocol, read_resume_info
 
     if not args.protocol and not args.resume:
         raise NlosLabError("give either --protocol FILE (new scan) or --resume SCAN (finish a partial scan)")
@@ -100,8 +100,8 @@ def run(args) -> int:
 
 
 def _scan(args, protocol, out: Path, seed: int, info) -> int:
+    from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.progress import ProgressBar
-    from nlos_lab.sequencer import ScanRunner
 
     bar = ProgressBar("scanning", protocol.n_positions, unit="positions")
     already = info.acquired if info is not None else 0
@@ -169,7 +169,7 @@ def _resume_hint(args, out: Path) -> str:
 
 def file_state(out: Path, positions: int) -> str:
     """What the scan file holds now, read back from it (after the writer closed it)."""
-    from nlos_lab.scanfile import open_scan_file
+    from nlos_lab.io.scanfile import open_scan_file
 
     if not out.exists():
         return f"nothing was written ({out} was not created)"

@@ -1,6 +1,6 @@
 """``nlos-lab sweep SCAN... --out DIR``: batch reconstructions and parameter sweeps on a Dask cluster.
 
-The composition-root side of :mod:`nlos_lab.sweep`: it builds the task list (every scan × every setting),
+The composition-root side of :mod:`nlos_lab.reconstruct.sweep`: it builds the task list (every scan × every setting),
 checks each setting through the reconstruct command's own parser before any work starts, opens the Dask
 client — on a :class:`distributed.LocalCluster` of worker processes on this machine (workers × numba
 threads = the cores), or on an existing scheduler given by ``--scheduler tcp://HOST:PORT`` — submits one
@@ -21,7 +21,7 @@ import uuid
 from pathlib import Path
 
 from nlos_lab.errors import InvalidParameterError, NlosLabError
-from nlos_lab.sweep import (
+from nlos_lab.reconstruct.sweep import (
     Progress,
     SweepTask,
     check_tasks,
@@ -265,7 +265,7 @@ def worker_budget(worker) -> tuple[int | None, str]:
 
 def task_on_worker(task: SweepTask, key: str) -> dict:
     """One sweep task, run on a Dask worker: says it started (the client's progress), then
-    :func:`nlos_lab.sweep.run_task` within the worker's memory budget."""
+    :func:`nlos_lab.reconstruct.sweep.run_task` within the worker's memory budget."""
     from distributed import get_worker
 
     worker = get_worker()

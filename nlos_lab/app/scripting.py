@@ -15,13 +15,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from nlos_lab.acquisition.protocols import Protocol, load_protocol
+from nlos_lab.acquisition.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, read_resume_info
 from nlos_lab.app import bench
 from nlos_lab.errors import SequencerError
 from nlos_lab.geometry import Setup
-from nlos_lab.protocols import Protocol, load_protocol
+from nlos_lab.io.scanfile import read_scan
 from nlos_lab.scan import CalibrationSpot, Scan
-from nlos_lab.scanfile import read_scan
-from nlos_lab.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, read_resume_info
 
 
 @dataclass
@@ -42,7 +42,7 @@ def open_bench(*, sim: bool = False, scene: str = "patch", seed: int = 0, transp
     Otherwise real devices: ``galvo`` a pyserial port or URL, ``camera`` "VID:PID[:SERIAL]" (on the USB
     bus, or on ``camera_backend``, or behind the bridge ``camera_sim`` / ``$NLOS_SC1_SIM`` names), and the
     bench's measured geometry from one source: ``bench_file`` (a bench description, see
-    :mod:`nlos_lab.benchfile`), ``geometry_scan`` (an earlier scan file of this bench), or ``geometry``
+    :mod:`nlos_lab.io.benchfile`), ``geometry_scan`` (an earlier scan file of this bench), or ``geometry``
     (origins, wall pixels), ``time_origin_s`` and ``calibration_spot``.
     """
     if sim:

@@ -20,8 +20,8 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import kernel_layout, selected_kernel
-from nlos_lab.reconstruct.kernel_front import layout_images, run_kernel
+from nlos_lab.reconstruct.kernels.gather import kernel_layout, selected_kernel
+from nlos_lab.reconstruct.kernels.selection import layout_images, run_kernel
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_factor,

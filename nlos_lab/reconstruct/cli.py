@@ -3,7 +3,7 @@
 The lead's ``nlos_lab/cli.py`` adds the sub-command with :func:`add_arguments` and calls :func:`run`.
 Besides the reconstruction file, the surface points are written as ASCII PLY next to it
 (``recon.h5`` → ``recon.ply``), and with ``--figure`` the figure of ``nlos-lab plot`` (``recon.png``,
-``nlos_lab.figures``). Progress goes to stderr, the summary to stdout; bad input exits with
+``nlos_lab.io.figures``). Progress goes to stderr, the summary to stdout; bad input exits with
 status 2 and one line on stderr, a failed reconstruction with status 1.
 """
 
@@ -130,7 +130,7 @@ def _fail(message: str, code: int) -> int:
 
 
 def run(args) -> int:
-    from nlos_lab.reconstruct.kernel import selected_kernel
+    from nlos_lab.reconstruct.kernels.gather import selected_kernel
     from nlos_lab.reconstruct.pipeline import reconstruct
     from nlos_lab.reconstruct.ply import write_ply
     from nlos_lab.reconstruct.recfile import write_reconstruction
@@ -153,7 +153,7 @@ def run(args) -> int:
     if problem:
         return _fail(problem, EXIT_BAD_INPUT)
     try:
-        from nlos_lab.ytal import load_capture
+        from nlos_lab.io.ytal import load_capture
         scan = load_capture(args.scan)
     except (NlosLabError, OSError) as err:
         return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)
@@ -208,7 +208,7 @@ def run(args) -> int:
         print(warning)
     print(f"  wrote {args.out} and {ply_path}")
     if figure_path is not None:
-        from nlos_lab.figures import write_figure
+        from nlos_lab.io.figures import write_figure
         try:
             write_figure(recon, figure_path, overwrite=True, recon_name=os.path.basename(args.out))
         except NlosLabError as err:
@@ -268,5 +268,5 @@ def _figure_path(args):
     """Where ``--figure`` draws: beside the reconstruction file, with .png; None without ``--figure``."""
     if not getattr(args, "figure", False):
         return None
-    from nlos_lab.figures import figure_path_for
+    from nlos_lab.io.figures import figure_path_for
     return figure_path_for(args.out)

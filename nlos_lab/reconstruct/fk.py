@@ -35,7 +35,7 @@ interpolated (between bin centres, as the backprojection reads them) onto one co
 The lattice covers the depths the grid can receive light from (the grid's nearest depth to its farthest
 distance from any spot, widened by three time responses), intersected with the capture's window.
 
-The slow, obvious version of steps 1–4 is :mod:`nlos_lab.reconstruct.fk_reference`.
+The slow, obvious version of steps 1–4 is :mod:`nlos_lab.reconstruct.testing.fk_reference`.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ from nlos_lab import jit_cache
 from nlos_lab.errors import MemoryBudgetError, ReconstructionError
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-from nlos_lab.reconstruct.kernel import load_at
+from nlos_lab.reconstruct.kernels.gather import load_at
 from nlos_lab.reconstruct.memory import budget_bytes, gb
 
 # numba's cache directory for this source version, chosen before the cached kernels below are defined

@@ -9,7 +9,7 @@ measurement n with laser spot L_n and sensor spot S_n, the path through voxel ce
 recorded at ``D/c + jitter_n`` (corrected time = t − jitter, as for streak scans), i.e. at the fractional
 bin position ``x = (D/c + jitter_n − time_start)/time_bin − 0.5`` (0 = centre of bin 0). The voxel receives
 ``(r2·r3)^α · I_n(x)``, the transient linearly interpolated between bin centres and 0 outside the window —
-exactly the definition of :mod:`nlos_lab.reconstruct.kernel`, with the pixel index tied to the laser index.
+exactly the definition of :mod:`nlos_lab.reconstruct.kernels.gather`, with the pixel index tied to the laser index.
 
 Kernel: the per-measurement constant ``a_n = (r1_n + r4_n)/(c·dt) + (jitter_n − t0)/dt − 0.5 + 1`` is
 computed in float64 and stored in float32 (after the cancellation of the large terms it is a few thousand
@@ -46,9 +46,9 @@ from numba.core.extending import intrinsic
 from nlos_lab import jit_cache
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, Setup
-from nlos_lab.reconstruct import paired_window
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernel import (
+from nlos_lab.reconstruct.kernels import paired_window
+from nlos_lab.reconstruct.kernels.gather import (
     FASTMATH,
     PAD_FRONT,
     pad_images,
@@ -56,6 +56,7 @@ from nlos_lab.reconstruct.kernel import (
     selected_kernel,
     voxel_centre,
 )
+from nlos_lab.reconstruct.kernels.window import EXTRA, window_images, window_row
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_bin_offsets,
@@ -64,7 +65,6 @@ from nlos_lab.reconstruct.measurements import (
     check_jitter,
     downsample_time,
 )
-from nlos_lab.reconstruct.window_kernel import EXTRA, window_images, window_row
 
 # numba's cache directory for this source version, chosen before the cached kernels below are defined
 jit_cache.configure()

@@ -21,7 +21,7 @@ from nlos_lab.reconstruct.coarse import (
 )
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-from nlos_lab.reconstruct.kernel import selected_kernel
+from nlos_lab.reconstruct.kernels.gather import selected_kernel
 from nlos_lab.reconstruct.measurements import check_image
 from nlos_lab.reconstruct.memory import check_fits, pass_estimate
 from nlos_lab.reconstruct.params import ReconParams

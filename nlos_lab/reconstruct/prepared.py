@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernel import (
+from nlos_lab.reconstruct.kernels.gather import (
     PAD_FRONT,
     TILE_U,
     TILE_V,
@@ -27,9 +27,9 @@ from nlos_lab.reconstruct.kernel import (
     time_major_rows,
     time_major_stride,
 )
-from nlos_lab.reconstruct.kernel_front import run_kernel
+from nlos_lab.reconstruct.kernels.selection import run_kernel
+from nlos_lab.reconstruct.kernels.window import EXTRA, window_row
 from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, pixel_groups
-from nlos_lab.reconstruct.window_kernel import EXTRA, window_row
 
 # numba's cache directory for this source version, chosen before the cached kernels below are defined
 jit_cache.configure()

@@ -288,7 +288,7 @@ KERNELS = ("window", "gather")
 def selected_kernel(requested: str | None = None) -> str:
     """Which backprojection kernel runs: ``requested``, else $NLOS_KERNEL, else the window kernel
     (:mod:`window_kernel`) on CPUs with AVX-512F and this module's gather kernel elsewhere."""
-    from nlos_lab.reconstruct.simd import avx512_available
+    from nlos_lab.reconstruct.kernels.simd import avx512_available
 
     name = requested if requested is not None else (os.environ.get(KERNEL_ENV) or None)
     if name is None:

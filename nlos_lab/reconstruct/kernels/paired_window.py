@@ -38,9 +38,9 @@ from numba.core import cgutils, types
 from numba.core.extending import intrinsic
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernel import FASTMATH, PAD_BACK, PAD_FRONT, voxel_centre
-from nlos_lab.reconstruct.simd import LANES, WINDOW
-from nlos_lab.reconstruct.window_kernel import EXTRA, window_row
+from nlos_lab.reconstruct.kernels.gather import FASTMATH, PAD_BACK, PAD_FRONT, voxel_centre
+from nlos_lab.reconstruct.kernels.simd import LANES, WINDOW
+from nlos_lab.reconstruct.kernels.window import EXTRA, window_row
 
 # numba's cache directory for this source version, chosen before the cached kernels below are defined
 jit_cache.configure()

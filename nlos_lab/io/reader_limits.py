@@ -7,7 +7,7 @@ are wide — every bench we know of sits well inside them — but they keep absu
 float32 bin offsets and 32-bit indices they would overflow. docs/formats.md ("What the reader accepts")
 lists them with the reason for each.
 
-Only numpy here (the core's rule); the HDF5 side of the checks is in :mod:`nlos_lab.h5items`.
+Only numpy here (the core's rule); the HDF5 side of the checks is in :mod:`nlos_lab.io.h5items`.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The slow, obvious backprojection: the oracle the numba kernel is tested against.
 
 Plain loops over voxels and laser positions, numpy over pixels, float64 throughout, written straight
-from the definition (see :mod:`nlos_lab.reconstruct.kernel`): the path through the voxel centre, its
+from the definition (see :mod:`nlos_lab.reconstruct.kernels.gather`): the path through the voxel centre, its
 fractional bin relative to bin centres (jitter added to the arrival time), the image linearly
 interpolated with ``np.interp`` on the bin centres with zero one bin outside the window, weighted by
 ``(r2·r3)^α``. Only for small problems.

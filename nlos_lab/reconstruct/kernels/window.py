@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernel import (
+from nlos_lab.reconstruct.kernels.gather import (
     FASTMATH,
     PAD_BACK,
     PAD_FRONT,
@@ -48,7 +48,7 @@ from nlos_lab.reconstruct.kernel import (
     time_major_stride,
     voxel_centre,
 )
-from nlos_lab.reconstruct.simd import (
+from nlos_lab.reconstruct.kernels.simd import (
     LANES,
     MULTI,
     SPAN_LIMIT,

@@ -1,7 +1,7 @@
 """The typed front end of the backprojection kernels: one call that runs the selected kernel.
 
-The gather kernel lives in :mod:`nlos_lab.reconstruct.kernel`, the window kernel in
-:mod:`nlos_lab.reconstruct.window_kernel` (which builds on the gather kernel's padding and voxel helpers);
+The gather kernel lives in :mod:`nlos_lab.reconstruct.kernels.gather`, the window kernel in
+:mod:`nlos_lab.reconstruct.kernels.window` (which builds on the gather kernel's padding and voxel helpers);
 this module sits above both, so that neither needs the other at call time and the two stay free of an
 import circle. It converts images between the layouts and refuses, in Python, what no kernel may see.
 """
@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from nlos_lab.geometry import C_M_PER_S
-from nlos_lab.reconstruct import window_kernel as W
-from nlos_lab.reconstruct.kernel import (
+from nlos_lab.reconstruct.kernels import window as W
+from nlos_lab.reconstruct.kernels.gather import (
     INDEX_LIMIT,
     LAYOUTS,
     TILE_U,

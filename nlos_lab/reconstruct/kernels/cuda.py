@@ -24,7 +24,7 @@ import numpy as np
 from numba import cuda
 
 from nlos_lab.geometry import C_M_PER_S
-from nlos_lab.reconstruct.kernel import PAD_FRONT, pad_images, padded_row_stride
+from nlos_lab.reconstruct.kernels.gather import PAD_FRONT, pad_images, padded_row_stride
 from nlos_lab.reconstruct.measurements import check_bin_offsets
 
 MAX_LASERS = 64          # lasers per launch (local arrays need a size known when compiling)

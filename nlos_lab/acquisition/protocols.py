@@ -1,0 +1,228 @@
+"""Scan protocols: TOML files that say what to scan, how to set the camera, and how to calibrate.
+
+A protocol is data, validated on load: every error names the key, the value and what is allowed.
+The schema is documented in docs/protocols.md; the shipped protocols are in ``protocols/``.
+Units follow the key names: ``_m`` metres, ``_s`` seconds, ``_px`` camera pixels.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from nlos_lab.errors import ProtocolFileError
+from nlos_lab.geometry import DEFAULT_WALL_HEIGHT_M, DEFAULT_WALL_WIDTH_M, laser_spot_pattern
+
+TIME_RANGES_S = (0.5e-9, 1e-9, 2e-9, 5e-9, 10e-9)
+PROTOCOLS_DIR = Path(__file__).resolve().parents[2] / "protocols"
+
+
+def _num(sec: str, key: str, value, lo=None, hi=None, integer=False, lo_open=False):
+    name = f"[{sec}] {key}"
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ProtocolFileError(f"{name} = {value!r}: expected {'an integer' if integer else 'a number'}")
+    if integer and (not isinstance(value, int) and not float(value).is_integer()):
+        raise ProtocolFileError(f"{name} = {value!r}: expected an integer")
+    if not math.isfinite(value):
+        raise ProtocolFileError(f"{name} = {value!r}: expected a finite number")
+    if lo is not None and (value <= lo if lo_open else value < lo) or hi is not None and value > hi:
+        lo_txt = "-inf" if lo is None else f"{lo:g}"
+        hi_txt = "inf" if hi is None else f"{hi:g}"
+        bracket = "(" if lo_open else "["
+        raise ProtocolFileError(f"{name} = {value!r} is out of range: allowed {bracket}{lo_txt}, {hi_txt}]")
+    return int(value) if integer else float(value)
+
+
+MAX_EXPLICIT_SPOTS = 10_000
+"""Most spots an explicit ``spots_m`` list may hold (the same cap as ``positions`` of the lines pattern)."""
+
+MAX_TEXT = 10_000
+"""Longest name, description, scene or path (characters)."""
+
+
+def _str(sec, key, value, choices=None, *, multiline: bool = False):
+    if not isinstance(value, str):
+        raise ProtocolFileError(f"[{sec}] {key} = {value!r}: expected a string")
+    allowed = "\n\t" if multiline else ""
+    bad = next((c for c in value if (ord(c) < 32 or 127 <= ord(c) < 160) and c not in allowed), None)
+    if bad is not None:
+        raise ProtocolFileError(f"[{sec}] {key} = {value[:60]!r} holds the control character {bad!r}; "
+                                f"{'text' if multiline else 'names'} may not")
+    if len(value) > MAX_TEXT:
+        raise ProtocolFileError(f"[{sec}] {key} is {len(value)} characters long; at most {MAX_TEXT}")
+    if choices is not None and value not in choices:
+        raise ProtocolFileError(f"[{sec}] {key} = {value!r}: allowed values are {', '.join(map(repr, choices))}")
+    return value
+
+
+def _check_keys(sec: str, table: dict, allowed: set[str]) -> None:
+    if not isinstance(table, dict):
+        raise ProtocolFileError(f"[{sec}] must be a table, got {table!r}")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ProtocolFileError(
+            f"[{sec}] has unknown key {unknown[0]!r}; allowed keys: {', '.join(sorted(allowed))}")
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    time_range_s: float = 1e-9
+    mcp_gain: int = 40
+    exposure_s: float = 0.01
+    frames_summed: int = 1
+    trigger: str = "external"
+    trigger_delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class CalibrationPolicy:
+    jitter_tolerance_s: float = 10e-12     # |jitter| up to this is recorded and corrected; beyond: retake
+    power_tolerance: float = 0.2           # |power - 1| up to this is corrected; beyond: retake
+    spot_shift_tolerance_px: float = 1.5   # the spot moved more than this: pointing shift
+    max_retakes: int = 3                   # per position, then the scan pauses with the reason
+    reference_every: int = 0               # re-measure the reference every N positions (0: only when needed)
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    description: str
+    spots_m: np.ndarray                    # (N, 3) wall points
+    camera: CameraSettings
+    calibration: CalibrationPolicy
+    output: str = "scan.h5"
+    scene: str | None = None               # the simulated rig's hidden scene
+    source: str = field(default="", repr=False)   # the TOML text as loaded
+
+    @property
+    def n_positions(self) -> int:
+        return len(self.spots_m)
+
+
+_TOP = {"name", "description", "scan", "camera", "calibration", "output", "simulation"}
+_SCAN = {"pattern", "positions", "lines", "line_span_m", "gap_m", "reach_m", "spots_m"}
+_CAMERA = {"time_range_s", "mcp_gain", "exposure_s", "frames_summed", "trigger", "trigger_delay_s"}
+_CAL = {"jitter_tolerance_s", "power_tolerance", "spot_shift_tolerance_px", "max_retakes", "reference_every"}
+_OUTPUT = {"path"}
+_SIM = {"scene"}
+
+
+def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
+    """Parse and validate protocol TOML text; raises ProtocolFileError naming key, value and range."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ProtocolFileError(f"{origin}: not valid TOML: {err}") from err
+    _check_keys("top level", data, _TOP)
+    name = _str("top level", "name", data.get("name", Path(origin).stem))
+    description = _str("top level", "description", data.get("description", ""), multiline=True)
+    if "scan" not in data:
+        raise ProtocolFileError(f"{origin}: missing [scan] table (what to scan)")
+    scan = data["scan"]
+    _check_keys("scan", scan, _SCAN)
+    pattern = _str("scan", "pattern", scan.get("pattern", "lines"), ("lines", "explicit"))
+    if pattern == "lines":
+        extra = sorted({"spots_m"} & set(scan))
+        if extra:
+            raise ProtocolFileError("[scan] spots_m is only allowed with pattern = 'explicit'")
+        n = _num("scan", "positions", scan.get("positions", 60), 1, 10_000, integer=True)
+        lines = _num("scan", "lines", scan.get("lines", 4), 1, 100, integer=True)
+        span = _num("scan", "line_span_m", scan.get("line_span_m", 0.18), 0, DEFAULT_WALL_WIDTH_M)
+        gap = _num("scan", "gap_m", scan.get("gap_m", 0.03), 0, DEFAULT_WALL_HEIGHT_M / 2, lo_open=True)
+        reach = _num("scan", "reach_m", scan.get("reach_m", 0.18), gap, DEFAULT_WALL_HEIGHT_M / 2, lo_open=True)
+        spots = laser_spot_pattern(n, n_lines=lines, line_span_m=span, gap_m=gap, reach_m=reach)
+    else:
+        bad = sorted(set(scan) - {"pattern", "spots_m"})
+        if bad:
+            raise ProtocolFileError(f"[scan] {bad[0]} is only allowed with pattern = 'lines'")
+        raw = scan.get("spots_m")
+        if not isinstance(raw, list) or not raw:
+            raise ProtocolFileError("[scan] spots_m must be a non-empty list of [x, y] wall points in metres")
+        if len(raw) > MAX_EXPLICIT_SPOTS:
+            raise ProtocolFileError(f"[scan] spots_m lists {len(raw):,} spots; at most {MAX_EXPLICIT_SPOTS:,}")
+        rows = []
+        for k, row in enumerate(raw):
+            if not isinstance(row, list) or len(row) != 2:
+                raise ProtocolFileError(f"[scan] spots_m[{k}] = {row!r}: expected [x, y] in metres")
+            x = _num("scan", f"spots_m[{k}][0]", row[0], -DEFAULT_WALL_WIDTH_M / 2, DEFAULT_WALL_WIDTH_M / 2)
+            y = _num("scan", f"spots_m[{k}][1]", row[1], -DEFAULT_WALL_HEIGHT_M / 2, DEFAULT_WALL_HEIGHT_M / 2)
+            rows.append((x, y, 0.0))
+        spots = np.asarray(rows, dtype=np.float64)
+    cam = data.get("camera", {})
+    _check_keys("camera", cam, _CAMERA)
+    tr = _num("camera", "time_range_s", cam.get("time_range_s", 1e-9))
+    if not any(abs(tr - a) <= 1e-6 * a for a in TIME_RANGES_S):
+        raise ProtocolFileError(
+            f"[camera] time_range_s = {tr!r}: allowed values are {', '.join(f'{a:g}' for a in TIME_RANGES_S)}")
+    camera = CameraSettings(
+        time_range_s=tr,
+        mcp_gain=_num("camera", "mcp_gain", cam.get("mcp_gain", 40), 0, 63, integer=True),
+        exposure_s=_num("camera", "exposure_s", cam.get("exposure_s", 0.01), 1e-3, 10),
+        frames_summed=_num("camera", "frames_summed", cam.get("frames_summed", 1), 1, 1000, integer=True),
+        trigger=_str("camera", "trigger", cam.get("trigger", "external"), ("internal", "external")),
+        trigger_delay_s=_num("camera", "trigger_delay_s", cam.get("trigger_delay_s", 0.0), 0, 20e-9),
+    )
+    cal = data.get("calibration", {})
+    _check_keys("calibration", cal, _CAL)
+    policy = CalibrationPolicy(
+        jitter_tolerance_s=_num("calibration", "jitter_tolerance_s", cal.get("jitter_tolerance_s", 10e-12),
+                                0, 1e-9, lo_open=True),
+        power_tolerance=_num("calibration", "power_tolerance", cal.get("power_tolerance", 0.2), 0, 0.9,
+                             lo_open=True),
+        spot_shift_tolerance_px=_num("calibration", "spot_shift_tolerance_px",
+                                     cal.get("spot_shift_tolerance_px", 1.5), 0, 100, lo_open=True),
+        max_retakes=_num("calibration", "max_retakes", cal.get("max_retakes", 3), 0, 100, integer=True),
+        reference_every=_num("calibration", "reference_every", cal.get("reference_every", 0), 0, 100_000,
+                             integer=True),
+    )
+    out = data.get("output", {})
+    _check_keys("output", out, _OUTPUT)
+    output = check_output_path(_str("output", "path", out.get("path", f"{name}.h5")))
+    sim = data.get("simulation", {})
+    _check_keys("simulation", sim, _SIM)
+    scene = _str("simulation", "scene", sim["scene"]) if "scene" in sim else None
+    if not name.strip():
+        raise ProtocolFileError("[top level] name is empty")
+    return Protocol(name, description, spots, camera, policy, output, scene, text)
+
+
+def check_output_path(text: str) -> str:
+    """A protocol's ``[output] path``: a relative file name inside the working folder (docs/protocols.md).
+
+    A protocol is data that may come from anyone, so it may not write outside the folder the scan runs in:
+    absolute paths, ``..`` and a home-folder ``~`` are refused (``nlos-lab scan --out`` writes anywhere).
+    """
+    name = "[output] path"
+    if not text.strip():
+        raise ProtocolFileError(f"{name} is empty; give a file name such as 'scan.h5'")
+    pure = PurePosixPath(text.replace("\\", "/"))
+    if pure.is_absolute() or (len(text) > 1 and text[1] == ":"):
+        raise ProtocolFileError(f"{name} = {text!r} is absolute; a protocol writes inside the working folder "
+                                "(give a relative name, or pass --out on the command line to write elsewhere)")
+    if ".." in pure.parts or text.startswith("~"):
+        raise ProtocolFileError(f"{name} = {text!r} leaves the working folder; give a name inside it (or pass "
+                                "--out on the command line to write elsewhere)")
+    if pure.name in ("", "."):
+        raise ProtocolFileError(f"{name} = {text!r} names a folder, not a file")
+    return text
+
+
+def load_protocol(path) -> Protocol:
+    """Load a protocol file (a path, or the name of a shipped protocol such as ``paper-60``)."""
+    if any(ord(c) < 32 for c in str(path)):
+        raise ProtocolFileError(f"protocol file name {str(path)!r} holds a control character")
+    p = Path(path)
+    if not p.exists() and (PROTOCOLS_DIR / f"{path}.toml").exists():
+        p = PROTOCOLS_DIR / f"{path}.toml"
+    if not p.is_file():
+        shipped = ", ".join(sorted(x.stem for x in PROTOCOLS_DIR.glob("*.toml"))) if PROTOCOLS_DIR.is_dir() else ""
+        raise ProtocolFileError(f"protocol file {str(path)!r} does not exist (shipped protocols: {shipped})")
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ProtocolFileError(f"cannot read protocol {p}: {err}") from err
+    return parse_protocol(text, origin=str(p))
