@@ -18,8 +18,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from nlos_lab.forward import render_paired
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
-from nlos_lab.reconstruct.paired import render_paired
 from nlos_lab.scan import GroundTruth, Scan
 from nlos_lab.scenes import make_scene, plane
 

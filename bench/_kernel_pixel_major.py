@@ -12,7 +12,8 @@ import numba
 import numpy as np
 
 from nlos_lab.geometry import C_M_PER_S
-from nlos_lab.reconstruct.kernels.gather import FASTMATH, PAD_FRONT, padded_row_stride
+from nlos_lab.reconstruct.kernels.jit_settings import FASTMATH
+from nlos_lab.reconstruct.kernels.layouts import PAD_FRONT, padded_row_stride
 
 
 @numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)

@@ -33,7 +33,7 @@ runs after one warm-up run, wall time and process CPU time (both threads), the s
 
 ``--paired`` times the paired kernels instead (its own section of docs/benchmarks.md): a confocal capture of
 64 × 64 spots over 0.8 m × 0.8 m with 2048 bins of 4 ps (random transients, the y-tal convention: bin 0 at
-zero round trip), backprojected by the gather kernel of ``reconstruct/paired.py`` and by the window kernel
+zero round trip), backprojected by the gather kernel of ``reconstruct/kernels/paired.py`` and by the window kernel
 of ``reconstruct/kernels/paired_window.py`` (16-voxel groups, a 32-bin window of each transient looked up in
 registers) into (a) the fine grid of a board about 70 cm away (3 mm voxels, as the ``balanced`` preset) and
 (b) the coarse pass's search cube (16 mm voxels, bins summed by 4 as the coarse pass does).
@@ -63,6 +63,8 @@ from nlos_lab.reconstruct.grid import VoxelGrid  # noqa: E402
 from nlos_lab.reconstruct.kernels import gather as K  # noqa: E402
 from nlos_lab.reconstruct.kernels import window as W  # noqa: E402
 from nlos_lab.reconstruct.kernels.gather import all_tiles, load_at, tile_terms  # noqa: E402
+from nlos_lab.reconstruct.kernels.jit_settings import FASTMATH  # noqa: E402
+from nlos_lab.reconstruct.kernels.layouts import PAD_FRONT, pad_images, time_major_images, time_major_stride  # noqa: E402
 from nlos_lab.reconstruct.kernels.selection import run_kernel  # noqa: E402
 from nlos_lab.reconstruct.kernels.simd import avx512_available  # noqa: E402
 
@@ -70,13 +72,13 @@ SECTION = "Backprojection kernel (bench/backprojection.py)"
 PAIRED_SECTION = "Paired kernel (bench/backprojection.py --paired)"
 
 
-@numba.njit(parallel=True, nogil=True, fastmath=K.FASTMATH, cache=True)
+@numba.njit(parallel=True, nogil=True, fastmath=FASTMATH, cache=True)
 def gather_only_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_offset_bins, pixels, r4,
                       images, stride, n_bins, inv_c_dt, alpha, tiles, tile_u, tile_v):
     """The gather kernel's loops and loads, without its arithmetic (see the module docstring)."""
     n_las = laser_spots.shape[0]
     row = np.int32(stride)
-    k_max = np.int32(n_bins + K.PAD_FRONT)
+    k_max = np.int32(n_bins + PAD_FRONT)
     for t in numba.prange(tiles.shape[0]):
         flats, a_bins, w_las, b_bins, w_pix = tile_terms(tiles[t], shape, origin, axes, voxel_size, laser_spots, r1,
                                                          a_offset_bins, pixels, r4, inv_c_dt, alpha, tile_u, tile_v)
@@ -117,8 +119,8 @@ class Problem:
         self.jitter_s = rng.normal(0.0, 2 * self.setup.time_bin_s, n_positions)
         self.pixels = self.setup.wall_pixels
         self.r4 = np.linalg.norm(self.pixels - self.setup.camera_origin, axis=1)
-        self.padded = K.pad_images(self.images)
-        self.time_major = K.time_major_images(self.images)
+        self.padded = pad_images(self.images)
+        self.time_major = time_major_images(self.images)
         self.windows = W.window_images(self.images)
 
     def slab(self, n_layers: int) -> VoxelGrid:
@@ -154,7 +156,7 @@ class Problem:
                        self.windows if kind == "window" else self.time_major, s.n_bins, s.time_start_s,
                        s.time_bin_s, 1.0, layout="window" if kind == "window" else "time-major", kernel=kind)
         elif kind == "gather-only":
-            gather_only_tiles(heat, *args, self.time_major, K.time_major_stride(s.n_pixels), s.n_bins,
+            gather_only_tiles(heat, *args, self.time_major, time_major_stride(s.n_pixels), s.n_bins,
                               inv_c_dt, 1.0, all_tiles(grid.shape), K.TILE_U, K.TILE_V)
         elif kind == "window load-only":
             W.backproject_windows_load_only(heat, *args, self.windows, W.window_row(s.n_bins), s.n_bins, inv_c_dt, 1.0,
@@ -193,8 +195,6 @@ def timed_round_robin(fns: dict, repeats: int) -> dict:
 
 def paired_case(time_factor: int, seed: int = 0):
     """The 64 × 64 × 2048 confocal capture (bins summed by ``time_factor``): spots, r1 = r4, jitter, rows."""
-    from nlos_lab.reconstruct.kernels.gather import pad_images
-
     n = 64
     xs = np.linspace(-0.4, 0.4, n)
     spots = np.stack([*np.meshgrid(xs, xs, indexing="ij"), np.zeros((n, n))], axis=-1).reshape(-1, 3)
@@ -208,7 +208,7 @@ def paired_case(time_factor: int, seed: int = 0):
 
 
 def paired_main(args) -> int:
-    from nlos_lab.reconstruct.paired import paired_rows, run_paired_kernel
+    from nlos_lab.reconstruct.kernels.paired import paired_rows, run_paired_kernel
 
     t_start = time.perf_counter()
     load_before = os.getloadavg()

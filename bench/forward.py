@@ -106,7 +106,7 @@ def main(argv=None) -> int:
             "each run (a rig rendering one spot at a time reuses them: ~0.1 s per mannequin spot). "
             "Baseline: the same physics in plain numpy (loop over "
             "positions and samples, erf-integrated response), timed on ≤ 500 samples and 1–2 positions and "
-            "scaled linearly. Target of the foundation issue: the 10 000-sample mesh under 10 s.")
+            "scaled linearly. Target: the 10 000-sample mesh renders 60 positions in under 10 s.")
     if not args.no_write:
         update_section("Forward model (bench/forward.py)", body)
     return 0

@@ -23,21 +23,30 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import termios
 import threading
 import time
 
 import serial
 
 from drivers import gd2_protocol as proto
-from nlos_lab.acquisition.devices import GalvoResetError, GalvoScanner, Identity
+from nlos_lab.acquisition.devices import GalvoScanner, Identity
+from nlos_lab.acquisition.limits import GD2_LIMITS
 from nlos_lab.errors import (
     DeviceDisconnectedError,
     DeviceNotFoundError,
     DeviceProtocolError,
     DeviceTimeoutError,
+    GalvoResetError,
     InvalidParameterError,
+    LimitError,
+    NotArmedError,
 )
 from nlos_lab.galvo_optics import GalvoOptics
+
+LINK_ERRORS = (serial.SerialException, OSError, termios.error)
+"""What a serial link that went away raises: pyserial's own errors, the OS's, and ``termios.error`` from
+``flush()`` (``tcdrain``) on a pseudo-terminal or USB adapter whose other end is gone (it is not an OSError)."""
 
 READ_POLL_S = 0.02
 """pyserial read timeout while waiting for bytes (the driver keeps its own deadlines)."""
@@ -56,11 +65,15 @@ class GD2Galvo(GalvoScanner):
         retries: resends after a damaged or missing reply (so at most ``retries + 1`` attempts).
         banner_timeout_s: how long to wait for the banner after opening (the manual: 2.5 s).
         quiet_s: silence waited for before a resend, so late bytes of the failed attempt are discarded.
+
+    A move the interface refuses before sending carries the ``ERR`` number the board would have answered.
     """
+
+    refusal_codes = {LimitError: proto.ERR_LIMITS, NotArmedError: proto.ERR_NOT_ARMED}
 
     def __init__(self, port: str, *, optics: GalvoOptics | None = None, reply_timeout_s: float = 0.5,
                  retries: int = 3, banner_timeout_s: float = proto.BANNER_GIVE_UP_S, quiet_s: float = 0.02):
-        super().__init__(optics=optics)
+        super().__init__(optics=optics, limits=GD2_LIMITS)
         if not isinstance(port, str) or not port:
             raise InvalidParameterError(f"port must be a port name or pyserial URL, got {port!r}")
         for name, value in (("reply_timeout_s", reply_timeout_s), ("banner_timeout_s", banner_timeout_s)):
@@ -98,7 +111,7 @@ class GD2Galvo(GalvoScanner):
                 self.port, baudrate=proto.BAUDRATE, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
                 stopbits=serial.STOPBITS_ONE, xonxoff=False, rtscts=False, dsrdtr=False,
                 timeout=READ_POLL_S, write_timeout=1.0)
-        except (serial.SerialException, OSError, ValueError) as err:
+        except (*LINK_ERRORS, ValueError) as err:
             raise DeviceNotFoundError(f"cannot open the GD-2 port {self.port!r}: {err}") from err
         self._rx.clear()
 
@@ -119,7 +132,7 @@ class GD2Galvo(GalvoScanner):
                 return
             try:
                 ser.close()
-            except (serial.SerialException, OSError):
+            except LINK_ERRORS:
                 pass  # the port is already gone; nothing more to release
 
     def _lost(self, err: Exception, command: str | None):
@@ -137,7 +150,7 @@ class GD2Galvo(GalvoScanner):
         try:
             ser.write(data)
             ser.flush()
-        except (serial.SerialException, OSError) as err:
+        except LINK_ERRORS as err:
             self._lost(err, command)
 
     def _fill(self, command: str | None, wait: bool) -> int:
@@ -149,7 +162,7 @@ class GD2Galvo(GalvoScanner):
                 chunk = ser.read(max(1, waiting))
                 self._rx += chunk
                 return len(chunk)
-        except (serial.SerialException, OSError) as err:
+        except LINK_ERRORS as err:
             self._lost(err, command)
         return 0
 

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import re
 
-from nlos_lab.acquisition.devices import GalvoBusyError, GalvoCommandError, NotArmedError
 from nlos_lab.errors import (
     DeviceProtocolError,
     DeviceRefusedError,
+    GalvoBusyError,
+    GalvoCommandError,
     InterlockError,
     InvalidParameterError,
     LimitError,
+    NotArmedError,
     ServoFaultError,
 )
 

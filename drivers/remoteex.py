@@ -43,20 +43,18 @@ import numpy as np
 
 from drivers import remoteex_protocol as proto
 from nlos_lab.acquisition.devices import (
-    AcquisitionAbortedError,
-    CameraBusyError,
     CameraSettings,
     CameraStatus,
-    CameraValueRefusedError,
     Frame,
-    FrameTransferError,
     Identity,
     StreakCamera,
     TriggerMode,
-    UnknownRequestError,
-    validate_camera_setting,
 )
+from nlos_lab.acquisition.limits import REMOTEEX_LIMITS, check_float
 from nlos_lab.errors import (
+    AcquisitionAbortedError,
+    CameraBusyError,
+    CameraValueRefusedError,
     DeviceDisconnectedError,
     DeviceError,
     DeviceNotFoundError,
@@ -64,7 +62,9 @@ from nlos_lab.errors import (
     DeviceRefusedError,
     DeviceStateError,
     DeviceTimeoutError,
+    FrameTransferError,
     InvalidParameterError,
+    UnknownRequestError,
 )
 
 SCHEME = "remoteex://"
@@ -270,13 +270,18 @@ class RemoteExCamera(StreakCamera):
     ``acquisition_mode``: ``Acquire`` (16-bit analog, default), ``AI`` (analog integration) or ``PC``
     (photon counting); the latter two deliver 32-bit pixels, clipped to 16 bits (and flagged saturated
     where clipped) because frames and scan files hold uint16 counts.
+
+    Settings are checked against :data:`~nlos_lab.acquisition.limits.REMOTEEX_LIMITS` until the unit is
+    open; from then on its time ranges and MCP gain range are the ones the unit reports (``DevParamInfoEx``).
     """
+
+    refusal_codes = {CameraBusyError: proto.EC_CANNOT_EXECUTE}
 
     def __init__(self, host: str = "127.0.0.1", port: int = proto.DEFAULT_PORT, *, data_port: int | None = None,
                  serial: str | None = None, acquisition_mode: str = "Acquire", reply_timeout_s: float = 5.0,
                  app_start_timeout_s: float = 30.0, connect_timeout_s: float = 5.0, stop_timeout_s: float = 5.0,
                  max_image_retries: int = 2, poll_s: float = 0.2, zero_gain_on_close: bool = True):
-        super().__init__()
+        super().__init__(limits=REMOTEEX_LIMITS)
         if acquisition_mode not in ACQ_MODES:
             raise InvalidParameterError(f"acquisition_mode must be one of {', '.join(ACQ_MODES)}, "
                                         f"got {acquisition_mode!r}")
@@ -302,7 +307,6 @@ class RemoteExCamera(StreakCamera):
         self._link: _Link | None = None
         self._cmd_lock = threading.RLock()
         self._time_ranges: dict[float, str] = {}
-        self._gain_range = (0, 63)
         self._time_range_text = "1 ns"
         self._mode = "Operate"
         self._readout = None
@@ -332,7 +336,8 @@ class RemoteExCamera(StreakCamera):
 
     @property
     def gain_range(self) -> tuple[int, int]:
-        return self._gain_range
+        lim = self.limits["mcp_gain"]
+        return int(lim.minimum), int(lim.maximum)
 
     # ------------------------------------------------------------------------------ link and commands
     def _connect_link(self) -> None:
@@ -447,7 +452,12 @@ class RemoteExCamera(StreakCamera):
         gain = proto.parse_param_info(self._command("DevParamInfoEx", "TD", "MCP Gain"))
         if gain.minimum is None or gain.maximum is None:
             raise DeviceProtocolError("DevParamInfoEx(TD,MCP Gain) gives no numeric range")
-        self._gain_range = (int(gain.minimum), int(gain.maximum))
+        ranges = sorted(self._time_ranges)
+        self._set_limits(REMOTEEX_LIMITS.narrowed(
+            time_range_s={"choices": tuple(ranges), "labels": tuple(self._time_ranges[t] for t in ranges),
+                          "source": "the unit's DevParamInfoEx(TD,Time Range)"},
+            mcp_gain={"minimum": int(gain.minimum), "maximum": int(gain.maximum),
+                      "source": "the unit's DevParamInfoEx(TD,MCP Gain)"}))
 
     def _close_link(self) -> None:
         if self._link is not None:
@@ -512,20 +522,16 @@ class RemoteExCamera(StreakCamera):
         return t
 
     def configure(self, **changes) -> CameraSettings:
-        """As :meth:`StreakCamera.configure`, and the time range and MCP gain are also checked against what
-        the streak unit listed (``DevParamInfoEx``) before anything is sent."""
-        clean = {name: validate_camera_setting(name, value) for name, value in changes.items()}
-        if "time_range_s" in clean and self._time_ranges:
-            t = clean["time_range_s"]
-            if not any(abs(t - a) <= 1e-9 * a for a in self._time_ranges):
-                listed = ", ".join(self._time_ranges[a] for a in sorted(self._time_ranges))
+        """As :meth:`StreakCamera.configure`, which checks every value against :attr:`limits` (from open on,
+        the time ranges and MCP gain range the streak unit listed); a time range the unit does not list is
+        refused naming the unit's own list, as HPD-TA spells it."""
+        if "time_range_s" in changes:
+            allowed = self.limits["time_range_s"]
+            t = check_float("time_range_s", changes["time_range_s"], 0.0, 1.0, "s")
+            if allowed.choice_for(t) is None:
+                listed = ", ".join(allowed.labels) if allowed.labels else allowed.choices_text()
                 raise InvalidParameterError(f"time_range_s = {t:g} s is not one of the streak unit's time ranges "
                                             f"({listed})")
-        if "mcp_gain" in clean:
-            lo, hi = self._gain_range
-            if not lo <= clean["mcp_gain"] <= hi:
-                raise InvalidParameterError(f"mcp_gain must be {lo} ... {hi} on this streak unit, "
-                                            f"got {clean['mcp_gain']}")
         return super().configure(**changes)
 
     def _do_configure(self, changes: dict) -> None:

@@ -29,30 +29,31 @@ import usb.util
 
 from drivers import sc1_protocol as proto
 from nlos_lab.acquisition.devices import (
+    CameraSettings,
+    CameraStatus,
+    Frame,
+    Identity,
+    StreakCamera,
+    TriggerMode,
+    validate_camera_setting,
+)
+from nlos_lab.acquisition.limits import SC1_LIMITS
+from nlos_lab.errors import (
     AcquisitionAbortedError,
     CameraBusyError,
     CameraDisconnectedError,
-    CameraSettings,
-    CameraStatus,
     CameraValueRefusedError,
-    Frame,
-    FrameTransferError,
-    Identity,
-    NoTriggerError,
-    StreakCamera,
-    TriggerMode,
-    TubeProtectionError,
-    UnknownRequestError,
-    validate_camera_setting,
-)
-from nlos_lab.errors import (
     DeviceDisconnectedError,
     DeviceError,
     DeviceNotFoundError,
     DeviceProtocolError,
     DeviceRefusedError,
     DeviceTimeoutError,
+    FrameTransferError,
     InvalidParameterError,
+    NoTriggerError,
+    TubeProtectionError,
+    UnknownRequestError,
 )
 
 READ_CHUNK_BYTES = 128 * proto.BULK_PACKET_SIZE  # 64 KiB per bulk read
@@ -104,12 +105,17 @@ def _is_gone(err: usb.core.USBError) -> bool:
 
 
 class SC1Camera(StreakCamera):
-    """The SC-1 on USB, found by vendor/product id and, if given, its serial number string."""
+    """The SC-1 on USB, found by vendor/product id and, if given, its serial number string.
+
+    Settings are checked against :data:`~nlos_lab.acquisition.limits.SC1_LIMITS`.
+    """
+
+    refusal_codes = {CameraBusyError: proto.ERROR_BUSY}
 
     def __init__(self, vendor_id: int = proto.DEFAULT_VID, product_id: int = proto.DEFAULT_PID,
                  serial: str | None = None, *, backend=None, control_timeout_ms: int = 1000,
                  max_frame_retries: int = 3, poll_s: float = 0.2):
-        super().__init__()
+        super().__init__(limits=SC1_LIMITS)
         if int(max_frame_retries) != max_frame_retries or max_frame_retries < 0:
             raise InvalidParameterError(f"max_frame_retries must be an integer >= 0, "
                                         f"got {max_frame_retries!r}")
@@ -272,7 +278,7 @@ class SC1Camera(StreakCamera):
                 values[name] = bool(raw)
             else:
                 try:
-                    values[name] = validate_camera_setting(name, raw)
+                    values[name] = validate_camera_setting(name, raw, self.limits)
                 except InvalidParameterError as err:
                     raise DeviceProtocolError(f"SC-1 reports {name} = {raw!r}, outside its own range"
                                               ) from err

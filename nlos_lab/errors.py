@@ -99,5 +99,71 @@ class ServoFaultError(DeviceRefusedError):
     """A galvo servo did not settle or reports a fault."""
 
 
+# Kinds of device failure. Each driver maps its vendor's codes (a GD-2 ``ERR n``, an SC-1 "last error",
+# a RemoteEx EC) onto these; the ``code`` attribute of a refusal carries the vendor's own number.
+
+class NotArmedError(DeviceRefusedError, DeviceStateError):
+    """A move was asked of a galvo whose outputs are not armed."""
+
+
+class GalvoBusyError(DeviceRefusedError, DeviceStateError):
+    """The galvo controller was still busy with a previous command (the command was not executed)."""
+
+
+class GalvoCommandError(DeviceRefusedError, DeviceProtocolError):
+    """The galvo controller rejected a command as malformed (bad checksum, unknown command, bad argument)."""
+
+
+class GalvoResetError(DeviceStateError):
+    """The galvo controller reset itself unasked: it is disarmed with full-range limits."""
+
+
+class CameraValueRefusedError(LimitError):
+    """The camera refused a setting's value as out of its range."""
+
+
+class CameraBusyError(DeviceRefusedError, DeviceStateError):
+    """The camera is acquiring and cannot change a parameter or start again."""
+
+
+class NoTriggerError(DeviceRefusedError):
+    """External trigger mode and no trigger (laser sync) arrived."""
+
+
+class TubeProtectionError(DeviceRefusedError):
+    """Overexposure: the camera protected its tube (shutter closed, MCP gain set to 0)."""
+
+
+class UnknownRequestError(DeviceRefusedError, DeviceProtocolError):
+    """The camera does not know a request or parameter it was sent, or could not parse it."""
+
+
+class CameraDisconnectedError(DeviceDisconnectedError):
+    """The camera went away during an acquisition; ``frames`` holds the good frames before it."""
+
+    def __init__(self, message: str, frames=()):
+        super().__init__(message)
+        self.frames = list(frames)
+
+
+class FrameTransferError(DeviceProtocolError):
+    """Frames kept arriving damaged (or cut short) after the allowed re-acquisitions.
+
+    ``frames`` holds the good frames received; no frame with bad data is ever returned.
+    """
+
+    def __init__(self, message: str, frames=()):
+        super().__init__(message)
+        self.frames = list(frames)
+
+
+class AcquisitionAbortedError(DeviceStateError):
+    """``abort()`` stopped an acquisition; ``frames`` holds the good frames received before it."""
+
+    def __init__(self, message: str, frames=()):
+        super().__init__(message)
+        self.frames = list(frames)
+
+
 class SequencerError(NlosLabError):
     """A scan could not be run or resumed."""

@@ -22,6 +22,9 @@ sub-bin step (0.5 ps against σ = 6.4 ps: below 0.1 %).
 Self-occlusion (a solid of the scene shadowing a path to or from another) is computed only for scenes
 that declare ``needs_occlusion``; their solids are capsules, and a path segment is blocked when it
 passes closer to a capsule's axis than its radius.
+
+Paired captures (one sensor spot per laser spot, as scanning SPAD setups record them) are rendered
+measurement by measurement by :func:`render_paired`.
 """
 
 from __future__ import annotations
@@ -250,3 +253,23 @@ def _camera_side(setup: Setup, scene: Scene, chunk_samples: int) -> list:
         cache.clear()                      # one bench per scene at a time: keep memory bounded
         cache[key] = chunks
     return cache[key]
+
+
+def render_paired(setup: Setup, scene: Scene, *, exclude_first_and_last: bool = False) -> np.ndarray:
+    """Noise-free expected counts (N, 1, T) float32 of ``scene`` for a paired ``setup``, by the forward model.
+
+    Measurement n is rendered by :func:`render_expected` on the bench with the single laser
+    spot L_n and the single sensor spot S_n (third bounce, Lambertian cosines, bin-integrated Gaussian time
+    response). With ``exclude_first_and_last`` the laser and sensor origins are put on the spots
+    themselves, so r1 = r4 = 0: the transient y-tal stores when t_start excludes the first and last bounces.
+    """
+    if setup.n_pixels != setup.n_positions:
+        raise InvalidParameterError("render_paired needs a paired setup (one sensor spot per laser spot)")
+    out = np.zeros((setup.n_positions, 1, setup.n_bins), dtype=np.float32)
+    for n in range(setup.n_positions):
+        spot, sensor = setup.laser_spots[n], setup.wall_pixels[n]
+        one = Setup(spot if exclude_first_and_last else setup.laser_origin,
+                    sensor if exclude_first_and_last else setup.camera_origin,
+                    sensor[None, :], spot[None, :], setup.wall_normal, setup.window, fwhm_s=setup.fwhm_s)
+        out[n] = render_expected(one, scene)[0]
+    return out

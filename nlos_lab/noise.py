@@ -68,21 +68,6 @@ class NoiseModel:
         return np.minimum(counts, SATURATION_COUNTS).astype(np.uint16)
 
 
-def default_calibration_spot(setup: Setup, counts: float, bin_index: float = 20.5,
-                             half_width_px: int = 4) -> CalibrationSpot:
-    """The calibration spot of the default bench: near the +x end of the camera line, early in the window.
-
-    A split-off portion of the beam, delayed to arrive ``bin_index`` bins after the window opens,
-    before any third-bounce light (the window leaves 44 bins before the scene's first return): 6 σ of
-    the time response from the window's start and from the scene's earliest light.
-    """
-    # 3 half-widths (6 sigma of its profile) from the end of the line: none of the spot falls off it
-    pixel = setup.n_pixels - 1 - 3 * half_width_px if setup.n_pixels > 6 * half_width_px else setup.n_pixels // 2
-    return CalibrationSpot(pixel=int(pixel), half_width_px=int(half_width_px),
-                           time_s=setup.time_start_s + bin_index * setup.time_bin_s, counts=float(counts),
-                           wall_point=tuple(float(x) for x in setup.wall_pixels[pixel]))
-
-
 def calibration_spot_image(setup: Setup, spot: CalibrationSpot, jitter_s: float = 0.0,
                            pixel_shift: float = 0.0) -> np.ndarray:
     """Expected counts (P, T) of the calibration spot at reference power.

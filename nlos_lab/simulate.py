@@ -1,7 +1,7 @@
 """Simulated scans: a hidden scene rendered on a bench, recorded with noise, calibration measured.
 
 This is the job of ``nlos-lab simulate``; the simulated rig of ``sim_devices`` uses the same parts
-position by position.
+position by position, the simulated bench's calibration spot (:func:`default_calibration_spot`) included.
 """
 
 from __future__ import annotations
@@ -16,13 +16,28 @@ from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
 from nlos_lab.geometry import Setup, default_setup, fit_time_window
-from nlos_lab.noise import NoiseModel, calibration_spot_image, default_calibration_spot
-from nlos_lab.scan import EVENT_DTYPE, GroundTruth, Scan
+from nlos_lab.noise import NoiseModel, calibration_spot_image
+from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, Scan
 from nlos_lab.scenes import Scene, make_scene
 
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def default_calibration_spot(setup: Setup, counts: float, bin_index: float = 20.5,
+                             half_width_px: int = 4) -> CalibrationSpot:
+    """The calibration spot of the default bench: near the +x end of the camera line, early in the window.
+
+    A split-off portion of the beam, delayed to arrive ``bin_index`` bins after the window opens,
+    before any third-bounce light (the window leaves 44 bins before the scene's first return): 6 σ of
+    the time response from the window's start and from the scene's earliest light.
+    """
+    # 3 half-widths (6 sigma of its profile) from the end of the line: none of the spot falls off it
+    pixel = setup.n_pixels - 1 - 3 * half_width_px if setup.n_pixels > 6 * half_width_px else setup.n_pixels // 2
+    return CalibrationSpot(pixel=int(pixel), half_width_px=int(half_width_px),
+                           time_s=setup.time_start_s + bin_index * setup.time_bin_s, counts=float(counts),
+                           wall_point=tuple(float(x) for x in setup.wall_pixels[pixel]))
 
 
 def simulate_scan(scene: Scene | str, setup: Setup | None = None, n_positions: int = 60, seed: int = 0,

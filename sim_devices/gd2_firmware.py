@@ -12,8 +12,10 @@ import math
 import re
 from dataclasses import dataclass
 
-CODE_MIN = -32768
-CODE_MAX = 32767
+from nlos_lab.acquisition.limits import GD2_LIMITS
+
+CODE_MIN = int(GD2_LIMITS["code"].minimum)
+CODE_MAX = int(GD2_LIMITS["code"].maximum)
 VOLTS_PER_CODE = 10.0 / 32768.0
 
 FLAG_ARMED = 0x01

@@ -39,11 +39,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlos_lab.acquisition.limits import REMOTEEX_LIMITS
 from sim_devices.sc1 import FrameContext, ramp_pattern
 
 READOUT_S = 0.040
 SWEEP_NONLINEARITY = 0.025
-TIME_RANGES = ("500 ps", "1 ns", "2 ns", "5 ns", "10 ns")
 _UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "ps": 1e-12}
 _COMMAND_RE = re.compile(r"^([A-Za-z][A-Za-z0-9]*)\((.*)\)$")
 ACQ_MODES = ("Live", "SingleLive", "Acquire", "AI", "PC")
@@ -63,6 +63,10 @@ def write_time(seconds: float) -> str:
         if n >= 1 and abs(n - round(n)) <= 1e-6 * n:
             return f"{int(round(n))} {unit}"
     return f"{int(round(seconds / 1e-15))} fs"
+
+
+TIME_RANGES = tuple(write_time(t) for t in REMOTEEX_LIMITS["time_range_s"].choices)
+"""What the simulated unit lists in ``DevParamInfoEx(TD,Time Range)`` unless told otherwise."""
 
 
 def scaling_table_s(time_range_s: float, rows: int, nonlinearity: float = SWEEP_NONLINEARITY) -> np.ndarray:
@@ -89,7 +93,7 @@ class SimRemoteEx:
     def __init__(self, *, width: int = 672, height: int = 512, serial: str = "C5680-SIM01", model: str = "C5680",
                  version: str = "9.5.0 pf3 (sim)", image_source: Callable[[FrameContext], np.ndarray] | None = None,
                  realistic_timing: bool = False, app_running: bool = True, time_ranges=TIME_RANGES,
-                 gain_max: int = 63, host: str = "127.0.0.1", port: int = 0):
+                 gain_max: int = int(REMOTEEX_LIMITS["mcp_gain"].maximum), host: str = "127.0.0.1", port: int = 0):
         self.width, self.height = int(width), int(height)
         self.serial, self.model, self.version = serial, model, version
         self.image_source = image_source or ramp_pattern
@@ -495,7 +499,8 @@ class SimRemoteEx:
         if (loc, param) == ("TD", "MCP Gain"):
             return f"0,{name},{param},1,{cur},0,{self.gain_max}", None
         if (loc, param) == ("Del", "Delay A"):
-            return f"0,{name},{param},4,{cur},0 ns,20 ns", None
+            delay = REMOTEEX_LIMITS["trigger_delay_s"]
+            return f"0,{name},{param},4,{cur},{write_time(delay.minimum)},{write_time(delay.maximum)}", None
         return f"0,{name},{param},5,{cur}", None
 
     def _choices(self, loc: str, param: str):
@@ -519,7 +524,7 @@ class SimRemoteEx:
                 return f"10,{name}", None
         elif (loc, param) == ("Del", "Delay A"):
             t = parse_time_s(value)
-            if t is None or not 0 <= t <= 20e-9 * (1 + 1e-12):
+            if t is None or not REMOTEEX_LIMITS["trigger_delay_s"].allows(t / (1 + 1e-12)):
                 return f"10,{name}", None
         else:
             return f"3,{name}", None     # read-only

@@ -37,8 +37,9 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup, fit_time_window
-from nlos_lab.noise import NoiseModel, calibration_spot_image, default_calibration_spot
+from nlos_lab.noise import NoiseModel, calibration_spot_image
 from nlos_lab.scenes import Scene, make_scene
+from nlos_lab.simulate import default_calibration_spot
 from sim_devices.sc1 import FrameContext, SC1Firmware, sweep_time_axis_s
 from sim_devices.usb_backend import SimUSBBackend
 

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlos_lab.acquisition.limits import SC1_LIMITS
+
 VENDOR_ID = 0x1209
 PRODUCT_ID = 0x5C01
 EP_IN = 0x81
@@ -42,7 +44,7 @@ _OUT_REQUESTS = {_SET_PARAM, _START, _ABORT}
 STATE_IDLE, STATE_EXPOSING, STATE_READOUT, STATE_ERROR = 0, 1, 2, 3
 ERR_NONE, ERR_RANGE, ERR_BUSY, ERR_NO_TRIGGER, ERR_TUBE, ERR_UNKNOWN = 0, 1, 2, 3, 4, 5
 
-TIME_RANGES_S = (0.5e-9, 1e-9, 2e-9, 5e-9, 10e-9)
+TIME_RANGES_S = SC1_LIMITS["time_range_s"].choices
 # parameter id -> (name, power-up value)
 PARAMS = {
     1: ("time_range_s", 1e-9),
@@ -59,22 +61,14 @@ SWEEP_NONLINEARITY = 0.03
 
 
 def param_allowed(param_id: int, value: float) -> bool:
-    """The manual's allowed values of each parameter."""
-    if not np.isfinite(value):
+    """The manual's allowed values of each parameter (the SC-1's limits table); trigger mode and shutter
+    travel as 0.0 / 1.0."""
+    if param_id not in PARAMS or not np.isfinite(value):
         return False
-    if param_id == 1:
-        return any(abs(value - t) <= 1e-9 * t for t in TIME_RANGES_S)
-    if param_id == 2:
-        return 0 <= value <= 63 and value == int(value)
-    if param_id == 3:
-        return 1e-3 <= value <= 10.0
-    if param_id in (4, 7):
+    name = PARAMS[param_id][0]
+    if name in ("trigger_mode", "shutter_open"):
         return value in (0.0, 1.0)
-    if param_id == 5:
-        return 1 <= value <= 1000 and value == int(value)
-    if param_id == 6:
-        return 0.0 <= value <= 20e-9
-    return False
+    return SC1_LIMITS[name].allows(value)
 
 
 def sweep_time_axis_s(time_range_s: float, height: int,
@@ -341,7 +335,7 @@ class SC1Firmware:
         return self._acq is not None or self._pending is not None
 
     def _start(self, n_frames: int) -> bytes:
-        if not 1 <= n_frames <= 65535:
+        if not SC1_LIMITS["n_frames"].allows(n_frames):
             raise Stall(ERR_RANGE, f"START needs 1 ... 65535 frames, got {n_frames}")
         if self._busy():
             raise Stall(ERR_BUSY, "START during an acquisition")

@@ -43,7 +43,7 @@ def _kernels():
 @pytest.fixture(params=_kernels())
 def each_kernel(request, monkeypatch):
     """Runs the test once per backprojection kernel this CPU has (the window kernel needs AVX-512F)."""
-    from nlos_lab.reconstruct.kernels.gather import KERNEL_ENV
+    from nlos_lab.reconstruct.kernels.selection import KERNEL_ENV
 
     monkeypatch.setenv(KERNEL_ENV, request.param)
     return request.param

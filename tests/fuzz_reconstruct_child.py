@@ -26,7 +26,7 @@ def _box(scan):
 
 def main(list_path: str) -> int:
     from nlos_lab.errors import NlosLabError
-    from nlos_lab.io.ytal import load_capture
+    from nlos_lab.io.capture import load_capture
     from nlos_lab.reconstruct.kernels.simd import avx512_available
     from nlos_lab.reconstruct.params import preset
     from nlos_lab.reconstruct.pipeline import reconstruct

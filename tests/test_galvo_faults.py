@@ -10,9 +10,8 @@ import os
 import time
 
 import pytest
-import serial
 
-from drivers.gd2 import GD2Galvo
+from drivers.gd2 import LINK_ERRORS, GD2Galvo
 from nlos_lab.acquisition.devices import GalvoResetError
 from nlos_lab.errors import (
     DeviceDisconnectedError,
@@ -109,7 +108,7 @@ def test_disconnect_raises_a_clear_error_and_the_next_call_reconnects(link):
     sim.disconnect()
     with pytest.raises(DeviceDisconnectedError, match="disconnected during") as info:
         g.move_codes(200, 200)
-    assert isinstance(info.value.__cause__, serial.SerialException | OSError)
+    assert isinstance(info.value.__cause__, LINK_ERRORS)
     assert not g.is_armed
     # the next call reopens the port: the board was reset (disarmed), our soft limits are sent again
     st = g.status()
@@ -119,6 +118,26 @@ def test_disconnect_raises_a_clear_error_and_the_next_call_reconnects(link):
     g.arm()
     g.move_codes(200, 200)
     assert sim.position_codes() == (200, 200)
+
+
+def test_a_dropped_link_is_always_reported_as_disconnected_whatever_the_transport_raised(link):
+    """A pulled cable shows up as an error from write(), from flush() (``termios.error`` on a pseudo-terminal
+    whose other end closed between the two, which is not an OSError) or from the next read, depending on
+    timing: every one of them must become the driver's DeviceDisconnectedError, never a raw transport
+    exception, or the sequencer could not reconnect. The race is hit by commanding right after the drop."""
+    g, sim = link
+    for i in range(16):
+        g.arm()                  # reopens the port after the previous drop; the board came back disarmed
+        sim.disconnect()
+        raised = None
+        for _ in range(3):       # the command may still get through before the simulator hangs up
+            try:
+                g.move_codes(100 + i, 100)
+            except DeviceDisconnectedError as err:
+                raised = err
+                break
+        assert raised is not None, "the link was dropped but three moves went through"
+        assert isinstance(raised.__cause__, LINK_ERRORS)
 
 
 def test_explicit_reconnect(link):

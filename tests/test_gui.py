@@ -153,7 +153,7 @@ def nominal_bench_file(path, n_pixels=672, n_bins=512):
     """A bench description of the paper's nominal bench (what a real session must now be given explicitly)."""
     from nlos_lab.geometry import default_setup
     from nlos_lab.io.benchfile import write_bench_description
-    from nlos_lab.noise import default_calibration_spot
+    from nlos_lab.simulate import default_calibration_spot
 
     setup = default_setup(n_pixels=n_pixels, n_bins=n_bins)
     return write_bench_description(path, setup, setup.time_start_s, default_calibration_spot(setup, counts=1.0))
@@ -182,7 +182,9 @@ def test_a_missing_device_is_shown_in_the_window(qtbot, window, tmp_path):
     d.camera_addr.setText("1209:5c01")
     d.geometry_file.setText(str(nominal_bench_file(tmp_path / "bench.toml")))
     d.connect_btn.click()
-    qtbot.waitUntil(lambda: window.banner.isVisible() and not window.session.device_busy, timeout=WAIT_MS)
+    # the panel's buttons follow the session's state on the next turn of the event loop: wait for both
+    qtbot.waitUntil(lambda: window.banner.isVisible() and not window.session.device_busy
+                    and d.connect_btn.isEnabled(), timeout=WAIT_MS)
     text = window.banner.plain_text()
     assert "Connect failed" in text and "no-such-port" in text and "plugged in" in text
     assert not window.session.is_connected and d.connect_btn.isEnabled() and d.galvo_light.state == "off"

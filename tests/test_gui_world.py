@@ -39,7 +39,7 @@ def test_a_reconstruction_of_the_letters_is_shown_as_seen_from_the_wall(qtbot, w
     above the stem and the nearest letter (the left I) at negative x."""
     path, recon = letters_recon
     u, v = recon.grid.axes[0], recon.grid.axes[1]
-    assert u[0] < -0.5 and v[1] < -0.5          # the case the issue saw: the grid turned by 180°
+    assert u[0] < -0.5 and v[1] < -0.5          # the case that drew mirrored: grid turned by 180°
     assert window.open_file(path, "reconstruction")
     qtbot.waitUntil(lambda: window.recon.renders > 0 and window.recon.world is not None, timeout=WAIT_MS)
     depth_mm = window.recon.items["depth"].image

@@ -26,13 +26,15 @@ COMPOSITION_ROOT = "nlos_lab.app"
 CORE_FORBIDDEN = ("drivers", "sim_devices", "ui", COMPOSITION_ROOT, "PySide6", "pyqtgraph", "serial", "usb")
 SHIMS = {"nlos_lab.cli": "nlos_lab.app.cli", "nlos_lab.scripting": "nlos_lab.app.scripting",
          **{f"nlos_lab.{old}": f"nlos_lab.{new}" for old, new in (
-             ("scanfile", "io.scanfile"), ("ytal", "io.ytal"), ("benchfile", "io.benchfile"),
+             ("scanfile", "io.scanfile"), ("benchfile", "io.benchfile"),
              ("hpdta_img", "io.hpdta_img"), ("figures", "io.figures"), ("devices", "acquisition.devices"),
              ("protocols", "acquisition.protocols"), ("sequencer", "acquisition.sequencer"),
              ("calibration", "acquisition.calibration"), ("live", "reconstruct.live"),
-             ("sweep", "reconstruct.sweep"))}}
+             ("sweep", "reconstruct.sweep"))},
+         "nlos_lab.ytal": ("nlos_lab.io.ytal", "nlos_lab.io.capture")}
 """Old public paths kept for users and scripts, each with the module it now lives in: a shim imports that
-module (the first two reach into ``nlos_lab.app``) and does nothing else."""
+module (the first two reach into ``nlos_lab.app``; ``load_capture`` left ``nlos_lab.io.ytal`` for
+``nlos_lab.io.capture``) and does nothing else."""
 APART = tuple((a, b) for a in ("drivers", "sim_devices")
               for b in ("drivers", "sim_devices", "ui", COMPOSITION_ROOT) if a != b)
 """Drivers and simulators never import each other, nor the window or the composition root that wires them."""
@@ -114,6 +116,14 @@ def imports(root: Path) -> list[Import]:
     return found
 
 
+def _homes(homes) -> str:
+    return homes if isinstance(homes, str) else " or ".join(homes)
+
+
+def _is_home(target: str, homes) -> bool:
+    return any(_within(target, h) for h in _homes(homes).split(" or "))
+
+
 def _is_reexport_only(path: Path) -> bool:
     """A shim's body: a docstring, imports, ``__all__ = [...]`` and ``if __name__ == "__main__":``."""
     for i, node in enumerate(ast.parse(path.read_text()).body):
@@ -137,7 +147,7 @@ def layer_violations(root: Path) -> list[str]:
     for imp in found:
         where = f"{known[imp.module].relative_to(root)}:{imp.line}: {imp.module} imports {imp.target}"
         if _within(imp.module, "nlos_lab") and not _within(imp.module, COMPOSITION_ROOT):
-            if imp.module in SHIMS and _within(imp.target, SHIMS[imp.module]):
+            if imp.module in SHIMS and _is_home(imp.target, SHIMS[imp.module]):
                 continue
             bad = [f for f in CORE_FORBIDDEN if _within(imp.target, f)]
             if bad:
@@ -148,12 +158,12 @@ def layer_violations(root: Path) -> list[str]:
     for shim in sorted(SHIMS.keys() & known.keys()):
         if not _is_reexport_only(known[shim]):
             out.append(f"{known[shim].relative_to(root)}: the shim {shim} holds more than re-exports of "
-                       f"{SHIMS[shim]}")
-        others = [i for i in found if i.module == shim and not _within(i.target, SHIMS[shim])
+                       f"{_homes(SHIMS[shim])}")
+        others = [i for i in found if i.module == shim and not _is_home(i.target, SHIMS[shim])
                   and any(_within(i.target, pkg) for pkg in PACKAGES)]
         for imp in others:
             out.append(f"{known[shim].relative_to(root)}:{imp.line}: the shim {shim} imports {imp.target}, "
-                       f"not its new home {SHIMS[shim]}")
+                       f"not its new home {_homes(SHIMS[shim])}")
     return list(dict.fromkeys(out))      # one line per import statement, however many names it takes
 
 

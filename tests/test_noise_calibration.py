@@ -5,7 +5,8 @@ import pytest
 
 from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.geometry import default_setup
-from nlos_lab.noise import SATURATION_COUNTS, NoiseModel, calibration_spot_image, default_calibration_spot
+from nlos_lab.noise import SATURATION_COUNTS, NoiseModel, calibration_spot_image
+from nlos_lab.simulate import default_calibration_spot
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from nlos_lab.app.bench import SimBench, open_bench, real_geometry
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup
 from nlos_lab.io.benchfile import write_bench_description
-from nlos_lab.noise import default_calibration_spot
+from nlos_lab.simulate import default_calibration_spot
 
 
 def test_a_real_bench_without_a_geometry_source_is_refused():

@@ -1,6 +1,6 @@
 """Adaptive refinement (nlos_lab.reconstruct.adaptive) against the full fine grid.
 
-The issue's criterion: the surfaces adaptive refinement finds match the full fine grid's — depths within
+The criterion: the surfaces adaptive refinement finds match the full fine grid's — depths within
 0.2 mm — while it backprojects fewer voxels. Scans are smaller than the paper's (as the recovery tests):
 depth comes from the time resolution, which fewer pixels and positions do not change.
 """

@@ -11,7 +11,7 @@ from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import write_scan
 from nlos_lab.reconstruct import ReconParams, read_reconstruction, reconstruct, write_reconstruction
 from nlos_lab.reconstruct.cli import parse_args, run
-from nlos_lab.reconstruct.kernels.gather import selected_kernel
+from nlos_lab.reconstruct.kernels.selection import selected_kernel
 from nlos_lab.reconstruct.ply import read_ply, write_ply
 from nlos_lab.reconstruct.testing.synthetic import point_scan
 

@@ -20,9 +20,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from nlos_lab.errors import MemoryBudgetError
+from nlos_lab.forward import render_paired
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup
 from nlos_lab.reconstruct import preset, reconstruct
-from nlos_lab.reconstruct.paired import render_paired
 from nlos_lab.scan import Scan
 from nlos_lab.scenes import Scene, mesh_samples, patch
 from nlos_lab.simulate import simulate_scan

@@ -7,7 +7,7 @@ checked also where the window kernel exists.
 import pytest
 
 from nlos_lab.errors import InvalidParameterError
-from nlos_lab.reconstruct.kernels import gather as K
+from nlos_lab.reconstruct.kernels import selection as K
 from nlos_lab.reconstruct.kernels import simd
 
 

@@ -13,7 +13,7 @@ from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.reconstruct.backprojection import Backprojector
 from nlos_lab.reconstruct.coarse import path_ranges, reachable_mask, window_path_range
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-from nlos_lab.reconstruct.kernels.gather import (
+from nlos_lab.reconstruct.kernels.layouts import (
     PAD_FRONT,
     pad_images,
     time_major_from_padded,

@@ -14,9 +14,10 @@ from hypothesis import strategies as st
 
 from nlos_lab.geometry import TimeWindow, default_setup, fit_time_window
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernels import gather as K
+from nlos_lab.reconstruct.kernels import layouts as K
 from nlos_lab.reconstruct.kernels import selection as F
 from nlos_lab.reconstruct.kernels import window as W
+from nlos_lab.reconstruct.kernels.gather import all_tiles
 from nlos_lab.reconstruct.kernels.simd import avx512_available
 from nlos_lab.reconstruct.testing.reference import reference_backprojection
 
@@ -112,7 +113,7 @@ def test_edge_tiles_and_a_subset_of_tiles():
     setup, images, jitter = problem()
     grid = VoxelGrid.from_world_box([-0.013, -0.011, 0.24], [0.013, 0.011, 0.25], 0.002)
     assert grid.shape[0] % 4 and grid.shape[1] % 4
-    tiles = K.all_tiles(grid.shape, 8, 8)[::3]
+    tiles = all_tiles(grid.shape, 8, 8)[::3]
     heat, _ = run(setup, grid, images, jitter, tile_u=8, tile_v=8, tiles=tiles)
     mask = np.zeros(grid.shape, dtype=bool)
     for a0, b0, c in tiles:

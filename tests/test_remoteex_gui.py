@@ -10,7 +10,7 @@ from sim_devices.serve import start_galvo_servers
 def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):
     from nlos_lab.geometry import default_setup
     from nlos_lab.io.benchfile import write_bench_description
-    from nlos_lab.noise import default_calibration_spot
+    from nlos_lab.simulate import default_calibration_spot
 
     setup = default_setup(n_pixels=32, n_bins=64)
     bench_file = write_bench_description(tmp_path / "bench.toml", setup, setup.time_start_s,

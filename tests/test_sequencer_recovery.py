@@ -1,5 +1,5 @@
 """A whole scan acquired through the sequencer (real drivers, simulated rig) recovers the hidden scene:
-the reconstruction checks of the reconstruction issue, on data that went galvo → camera → calibration
+the same checks as the reconstruction's own accuracy tests, on data that went galvo → camera → calibration
 checks → crash-safe file."""
 
 import numpy as np
@@ -13,8 +13,8 @@ from nlos_lab.reconstruct import preset, reconstruct
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 
-# 30 positions in 4 lines (the default bench pattern), 336 pixels: the size of the reconstruction issue's
-# letters test, so the same accuracy applies; the camera's 1 ns sweep has 512 rows of ~1.95 ps.
+# 30 positions in 4 lines (the default bench pattern), 336 pixels: the size of the reconstruction
+# tests' letters scan, so the same accuracy applies; the camera's 1 ns sweep has 512 rows of ~1.95 ps.
 PROTOCOL = """
 name = "letters-hil"
 [scan]

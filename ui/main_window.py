@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from PySide6 import QtCore, QtGui, QtWidgets
 
+from nlos_lab.acquisition.events import EventKind, PauseCause, ScanState
 from nlos_lab.acquisition.protocols import Protocol, load_protocol
 from nlos_lab.errors import NlosLabError
 from nlos_lab.saturation import saturated_share
@@ -447,31 +448,31 @@ class MainWindow(QtWidgets.QMainWindow):
 
     @QtCore.Slot(object)
     def _on_scan_event(self, ev) -> None:
+        # what to do is decided from the event's fields; its message is only shown
         kind = ev.kind
-        if kind == "frame_acquired":
+        if kind == EventKind.FRAME_ACQUIRED:
             where = f"position {ev.position}" if ev.position >= 0 else "calibration"
             self.streak.show_frame(ev.image, f"live: {where}, {ev.message}")
             return
-        if kind != "calibration":
+        if kind != EventKind.CALIBRATION:
             self.log.add(kind, ev.message, ev.position, ev.time)
-        if kind == "accepted":
+        if kind == EventKind.ACCEPTED:
             self._done += 1
             self.calibration.add("accepted", ev.position, ev.jitter_s, ev.power)
             if ev.image is not None:
                 self.streak.add_accepted(ev.position, ev.image)
                 self.calibration.set_saturation(ev.position, float(saturated_share(ev.image)))
-        elif kind == "rejected":
+        elif kind == EventKind.REJECTED:
             self.calibration.add("rejected", ev.position, ev.jitter_s, ev.power)
-        elif kind == "fault":
-            dev, _, text = ev.message.partition(": ")
-            self.devices.device_fault("galvo" if dev == "galvo" else "camera", text)
-        elif kind == "reconnected":
-            self.devices.device_fault("galvo" if ev.message.startswith("galvo") else "camera", ev.message,
-                                      recovered=True)
-        elif kind == "paused":
+        elif kind in (EventKind.FAULT, EventKind.RECONNECTED):
+            if ev.device is not None:
+                self.devices.device_fault(ev.device, ev.message, recovered=kind == EventKind.RECONNECTED)
+        elif kind == EventKind.PAUSED:
             self._stop_clock()
             self.run_panel.set_state("paused", can_start=False, detail=ev.message)
-            by_operator = ev.message == "paused by the operator"
+            if ev.device is not None:          # the device that kept failing
+                self.devices.device_fault(ev.device, ev.message)
+            by_operator = ev.cause == PauseCause.OPERATOR
             path = self._scan_info.out_path if self._scan_info is not None else "the scan file"
             self.banner.show_message(
                 "warning" if by_operator else "error", "Scan paused", ev.message,
@@ -479,7 +480,7 @@ class MainWindow(QtWidgets.QMainWindow):
                 f"in {path}." if by_operator else
                 f"Fix the cause (see the event log), then press Resume to retry this position, or Abort; the "
                 f"{self._done} positions recorded so far are safe in {path}.")
-        elif kind == "resumed":
+        elif kind == EventKind.RESUMED:
             self._running_since = time.monotonic()
             self.run_panel.set_state("running", can_start=False)
             if self.banner.isVisible() and self.banner.title_is("Scan paused"):
@@ -498,9 +499,9 @@ class MainWindow(QtWidgets.QMainWindow):
             summary = f"{outcome.acquired} of {total} positions in {path}"
             self.run_panel.set_progress(outcome.acquired, total, None)
             self.run_panel.set_state(outcome.state, can_start=self._can_start(), detail=summary)
-            if outcome.state == "done":
+            if outcome.state == ScanState.DONE:
                 self.banner.show_message("info", "Scan complete", summary)
-            elif outcome.state == "aborted":
+            elif outcome.state == ScanState.ABORTED:
                 self.banner.show_message("warning", "Scan aborted", summary,
                                          f"Finish it later with: nlos-lab scan --resume {path}"
                                          + (" --sim" if self.session.info and self.session.info.mode == "sim"
@@ -619,9 +620,9 @@ class MainWindow(QtWidgets.QMainWindow):
             self.streak.position.setValue(acquired[-1])
         self.streak._pending = True
         kinds = [k.decode() if isinstance(k, bytes) else str(k) for k in scan.events["kind"]]
-        if "accepted" in kinds:
+        if EventKind.ACCEPTED in kinds:
             for ev, kind in zip(scan.events, kinds, strict=True):
-                if kind in ("accepted", "rejected") and int(ev["position"]) >= 0:
+                if kind in (EventKind.ACCEPTED, EventKind.REJECTED) and int(ev["position"]) >= 0:
                     self.calibration.add(kind, int(ev["position"]), float(ev["jitter_s"]), float(ev["power"]))
         else:  # a scan without an event record (e.g. simulated): its stored corrections
             for i in acquired:
@@ -630,8 +631,9 @@ class MainWindow(QtWidgets.QMainWindow):
         self.log.add("open", f"{loaded.path}: {len(acquired)} of {setup.n_positions} positions, "
                              f"{len(kinds)} calibration events")
         for ev, kind in zip(scan.events, kinds, strict=True):
-            if kind in ("rejected", "fault", "paused", "failed", "aborted"):
-                reason = ev["reason"].decode() if isinstance(ev["reason"], bytes) else str(ev["reason"])
+            if kind in (EventKind.REJECTED, EventKind.FAULT, EventKind.PAUSED, EventKind.FAILED, EventKind.ABORTED):
+                reason = (ev["reason"].decode(errors="replace") if isinstance(ev["reason"], bytes)
+                          else str(ev["reason"]))
                 self.log.add(kind, reason, int(ev["position"]), ev["time"].decode() if isinstance(
                     ev["time"], bytes) else str(ev["time"]))
 

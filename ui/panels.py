@@ -14,6 +14,7 @@ from pathlib import Path
 
 from PySide6 import QtCore, QtWidgets
 
+from nlos_lab.acquisition.events import DeviceRole
 from nlos_lab.acquisition.protocols import PROTOCOLS_DIR, Protocol
 from ui.errors import ErrorReport
 from ui.session import SCENES, DeviceInfo, DeviceStatus
@@ -178,11 +179,12 @@ class DevicesPanel(QtWidgets.QWidget):
         for name, label in (("galvo", self.galvo_text), ("camera", self.camera_text)):
             label.setText(f"{name}: {self._identity[name]}\nin use by the scan")
 
-    def device_fault(self, kind: str, text: str, recovered: bool = False) -> None:
-        """A fault seen during the scan (kind "galvo" or "streak camera")."""
-        light = self.galvo_light if kind == "galvo" else self.camera_light
-        label = self.galvo_text if kind == "galvo" else self.camera_text
-        name = "galvo" if kind == "galvo" else "camera"
+    def device_fault(self, device: DeviceRole, text: str, recovered: bool = False) -> None:
+        """A fault (or, ``recovered``, its reconnect) of ``device`` seen during the scan; ``text`` is shown."""
+        device = DeviceRole(device)
+        light = self.galvo_light if device == DeviceRole.GALVO else self.camera_light
+        label = self.galvo_text if device == DeviceRole.GALVO else self.camera_text
+        name = "galvo" if device == DeviceRole.GALVO else "camera"
         light.set_state("warn" if recovered else "fault")
         label.setText(f"{name}: {self._identity[name]}\n{'recovered: ' if recovered else 'fault: '}{text}")
 

@@ -22,8 +22,9 @@ from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 
+from nlos_lab.acquisition.events import EventKind, ScanEvent
 from nlos_lab.acquisition.protocols import Protocol
-from nlos_lab.acquisition.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, dry_run
+from nlos_lab.acquisition.sequencer import Bench, ScanOutcome, ScanRunner, dry_run
 from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
 from ui.errors import ErrorReport, describe_error
@@ -359,12 +360,12 @@ class BenchSession(QObject):
 
     def _on_scan_event(self, info: ScanInfo, ev: ScanEvent, live: bool) -> None:
         """Called on the scan thread for every event of the runner."""
-        if ev.kind == "started":
+        if ev.kind == EventKind.STARTED:
             info.setup = info.runner.setup
             if live:
                 self._start_live(info)
             self.scan_started.emit(info)
-        elif ev.kind == "accepted" and self.live is not None:
+        elif ev.kind == EventKind.ACCEPTED and self.live is not None:
             try:
                 self.live.submit(ev.position, info.runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
             except BaseException as err:  # noqa: BLE001 - the scan goes on without the live view

@@ -14,10 +14,12 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from nlos_lab.acquisition.limits import DEFAULT_CAMERA_LIMITS, DeviceLimits
 from nlos_lab.errors import ProtocolFileError
 from nlos_lab.geometry import DEFAULT_WALL_HEIGHT_M, DEFAULT_WALL_WIDTH_M, laser_spot_pattern
 
-TIME_RANGES_S = (0.5e-9, 1e-9, 2e-9, 5e-9, 10e-9)
+TIME_RANGES_S = DEFAULT_CAMERA_LIMITS["time_range_s"].choices
+"""The time ranges a protocol may ask for when the camera it will run on is not known (the SC-1's), s."""
 PROTOCOLS_DIR = Path(__file__).resolve().parents[2] / "protocols"
 
 
@@ -69,13 +71,24 @@ def _check_keys(sec: str, table: dict, allowed: set[str]) -> None:
 
 
 @dataclass(frozen=True)
-class CameraSettings:
+class CameraRequest:
+    """What a protocol asks of the camera, with the protocol's defaults for keys it leaves out (a scan's
+    working point: gain 40, external trigger), as opposed to the camera's own state
+    (:class:`~nlos_lab.acquisition.devices.CameraSettings`)."""
+
     time_range_s: float = 1e-9
     mcp_gain: int = 40
     exposure_s: float = 0.01
     frames_summed: int = 1
     trigger: str = "external"
     trigger_delay_s: float = 0.0
+
+    def as_changes(self) -> dict:
+        """The request as keyword arguments of :meth:`StreakCamera.configure
+        <nlos_lab.acquisition.devices.StreakCamera.configure>`."""
+        return {"time_range_s": self.time_range_s, "mcp_gain": self.mcp_gain, "exposure_s": self.exposure_s,
+                "frames_summed": self.frames_summed, "trigger_mode": self.trigger,
+                "trigger_delay_s": self.trigger_delay_s}
 
 
 @dataclass(frozen=True)
@@ -92,7 +105,7 @@ class Protocol:
     name: str
     description: str
     spots_m: np.ndarray                    # (N, 3) wall points
-    camera: CameraSettings
+    camera: CameraRequest
     calibration: CalibrationPolicy
     output: str = "scan.h5"
     scene: str | None = None               # the simulated rig's hidden scene
@@ -111,8 +124,13 @@ _OUTPUT = {"path"}
 _SIM = {"scene"}
 
 
-def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
-    """Parse and validate protocol TOML text; raises ProtocolFileError naming key, value and range."""
+def parse_protocol(text: str, origin: str = "<protocol>", camera_limits: DeviceLimits | None = None) -> Protocol:
+    """Parse and validate protocol TOML text; raises ProtocolFileError naming key, value and range.
+
+    ``[camera]`` values are checked against ``camera_limits``, the limits of the camera the protocol will
+    run on (a bench's ``camera.limits``) where it is known, else against the default camera's (the SC-1's).
+    """
+    lim = DEFAULT_CAMERA_LIMITS if camera_limits is None else camera_limits
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -155,16 +173,21 @@ def parse_protocol(text: str, origin: str = "<protocol>") -> Protocol:
     cam = data.get("camera", {})
     _check_keys("camera", cam, _CAMERA)
     tr = _num("camera", "time_range_s", cam.get("time_range_s", 1e-9))
-    if not any(abs(tr - a) <= 1e-6 * a for a in TIME_RANGES_S):
-        raise ProtocolFileError(
-            f"[camera] time_range_s = {tr!r}: allowed values are {', '.join(f'{a:g}' for a in TIME_RANGES_S)}")
-    camera = CameraSettings(
+    ranges = lim["time_range_s"]
+    if not ranges.allows(tr, rel_tol=1e-6):
+        raise ProtocolFileError(f"[camera] time_range_s = {tr!r}: allowed values are {ranges.choices_text()}")
+
+    def _setting(key: str, default):
+        r = lim[key]
+        return _num("camera", key, cam.get(key, default), r.minimum, r.maximum, integer=r.integer)
+
+    camera = CameraRequest(
         time_range_s=tr,
-        mcp_gain=_num("camera", "mcp_gain", cam.get("mcp_gain", 40), 0, 63, integer=True),
-        exposure_s=_num("camera", "exposure_s", cam.get("exposure_s", 0.01), 1e-3, 10),
-        frames_summed=_num("camera", "frames_summed", cam.get("frames_summed", 1), 1, 1000, integer=True),
-        trigger=_str("camera", "trigger", cam.get("trigger", "external"), ("internal", "external")),
-        trigger_delay_s=_num("camera", "trigger_delay_s", cam.get("trigger_delay_s", 0.0), 0, 20e-9),
+        mcp_gain=_setting("mcp_gain", 40),
+        exposure_s=_setting("exposure_s", 0.01),
+        frames_summed=_setting("frames_summed", 1),
+        trigger=_str("camera", "trigger", cam.get("trigger", "external"), lim["trigger_mode"].choices),
+        trigger_delay_s=_setting("trigger_delay_s", 0.0),
     )
     cal = data.get("calibration", {})
     _check_keys("calibration", cal, _CAL)
@@ -211,8 +234,9 @@ def check_output_path(text: str) -> str:
     return text
 
 
-def load_protocol(path) -> Protocol:
-    """Load a protocol file (a path, or the name of a shipped protocol such as ``paper-60``)."""
+def load_protocol(path, camera_limits: DeviceLimits | None = None) -> Protocol:
+    """Load a protocol file (a path, or the name of a shipped protocol such as ``paper-60``); ``camera_limits``
+    as for :func:`parse_protocol`."""
     if any(ord(c) < 32 for c in str(path)):
         raise ProtocolFileError(f"protocol file name {str(path)!r} holds a control character")
     p = Path(path)
@@ -225,4 +249,4 @@ def load_protocol(path) -> Protocol:
         text = p.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ProtocolFileError(f"cannot read protocol {p}: {err}") from err
-    return parse_protocol(text, origin=str(p))
+    return parse_protocol(text, origin=str(p), camera_limits=camera_limits)

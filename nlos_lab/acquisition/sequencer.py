@@ -11,7 +11,9 @@ reference (the paper's Methods):
 
 Each accepted position is written and flushed before the next move, so a reader can follow live
 (SWMR) and a killed process leaves a valid partial file that ``resume`` completes. Every reference,
-rejection, retake and fault goes to ``/calibration/events`` with its reason, and to ``on_event``.
+rejection, retake and fault goes to ``/calibration/events`` with its reason, and to ``on_event`` as a
+:class:`~nlos_lab.acquisition.events.ScanEvent` whose fields (kind, device, failed check, pause cause) say
+what a listener needs; its message is the reason's text, for a person.
 
 Pause, resume and abort act between positions and may be called from any thread. The core names
 no concrete device: ``Bench`` holds device interfaces from :mod:`nlos_lab.acquisition.devices`.
@@ -19,7 +21,6 @@ no concrete device: ``Bench`` holds device interfaces from :mod:`nlos_lab.acquis
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 import threading
@@ -33,6 +34,15 @@ import numpy as np
 import nlos_lab
 from nlos_lab.acquisition.calibration import SpotMeasurement, measure_spot
 from nlos_lab.acquisition.devices import GalvoScanner, StreakCamera
+from nlos_lab.acquisition.events import (  # noqa: F401 - ScanEvent and the enums are imported from here too
+    DeviceRole,
+    EventKind,
+    PauseCause,
+    RejectReason,
+    ScanEvent,
+    ScanState,
+    now_iso,
+)
 from nlos_lab.acquisition.protocols import Protocol, parse_protocol
 from nlos_lab.errors import (
     DeviceError,
@@ -47,10 +57,6 @@ from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, resample_to
 
 REFERENCE_FRAMES = 3
 MIN_SPOT_TO_CAMERA_LINE_M = 0.01
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 @dataclass
@@ -97,21 +103,6 @@ class Bench:
 
 
 @dataclass(frozen=True)
-class ScanEvent:
-    """One thing the runner did. ``kind``: started, reference, position_started, frame_acquired,
-    calibration, accepted, rejected, retake, recalibrate, fault, reconnected, paused, resumed, done,
-    aborted, failed."""
-
-    kind: str
-    position: int
-    message: str
-    time: str = field(default_factory=_now)
-    jitter_s: float = math.nan
-    power: float = math.nan
-    image: np.ndarray | None = field(default=None, repr=False, compare=False)
-
-
-@dataclass(frozen=True)
 class DryRunReport:
     positions: int
     codes: list[tuple[int, int]]
@@ -125,7 +116,7 @@ class DryRunReport:
 @dataclass
 class ScanOutcome:
     path: Path
-    state: str                    # done | paused | aborted | failed
+    state: ScanState              # DONE | PAUSED | ABORTED | FAILED
     acquired: int
     positions: int
     events: list[ScanEvent]
@@ -351,11 +342,12 @@ class ScanRunner:
             raise SequencerError("a protocol is needed to start a scan")
         self.protocol = protocol
         self.events: list[ScanEvent] = []
-        self._state = "idle"
+        self._state = ScanState.IDLE
         self._cond = threading.Condition()
         self._pause_requested = False
         self._abort_requested = False
         self._pause_reason = ""
+        self._pause_why: tuple[PauseCause, DeviceRole | None, RejectReason | None] = (PauseCause.OPERATOR, None, None)
         self._reference: SpotMeasurement | None = None
         self._writer: ScanWriter | None = None
         self._written = 0
@@ -369,13 +361,18 @@ class ScanRunner:
 
     # control, from any thread ---------------------------------------------------------------------------
     @property
-    def state(self) -> str:
+    def state(self) -> ScanState:
         return self._state
 
     def pause(self, reason: str = "paused by the operator") -> None:
+        self._request_pause(reason, PauseCause.OPERATOR)
+
+    def _request_pause(self, reason: str, cause: PauseCause, device: DeviceRole | None = None,
+                       check: RejectReason | None = None) -> None:
         with self._cond:
             self._pause_requested = True
             self._pause_reason = reason
+            self._pause_why = (cause, device, check)
             self._cond.notify_all()
 
     def resume(self) -> None:
@@ -389,13 +386,16 @@ class ScanRunner:
             self._cond.notify_all()
 
     # events ---------------------------------------------------------------------------------------------
-    def _emit(self, kind: str, position: int, message: str, *, jitter_s=math.nan, power=math.nan,
-              image=None, record: bool = False) -> None:
-        ev = ScanEvent(kind, position, message, jitter_s=float(jitter_s), power=float(power), image=image)
+    def _emit(self, kind: EventKind, position: int, message: str, *, jitter_s=math.nan, power=math.nan,
+              image=None, record: bool = False, device: DeviceRole | None = None,
+              reason: RejectReason | None = None, cause: PauseCause | None = None) -> None:
+        ev = ScanEvent(kind, position, message, jitter_s=float(jitter_s), power=float(power), image=image,
+                       device=device, reason=reason, cause=cause)
         self.events.append(ev)
         if record and self._writer is not None:
-            self._writer.add_events(np.array([(ev.time[:32], position, kind[:16], message[:128],
-                                               ev.jitter_s, ev.power)], dtype=EVENT_DTYPE))
+            self._writer.add_events(np.array([(_record_text(ev.time, 32), position, _record_text(ev.kind, 16),
+                                               _record_text(message, 128), ev.jitter_s, ev.power)],
+                                             dtype=EVENT_DTYPE))
         if self.on_event is not None:
             self.on_event(ev)
 
@@ -411,14 +411,14 @@ class ScanRunner:
     def run(self) -> ScanOutcome:
         """Run (or resume) the scan in this thread; returns when done, paused (if ``stop_when_paused``),
         aborted or failed. The file is valid and resumable in every case."""
-        self._state = "running"
+        self._state = ScanState.RUNNING
         try:
             self._prepare()
             todo = [i for i in range(self.protocol.n_positions) if not self._writer.acquired[i]]
-            self._emit("started", -1, f"{'resuming' if self.resume_mode else 'starting'} "
+            self._emit(EventKind.STARTED, -1, f"{'resuming' if self.resume_mode else 'starting'} "
                        f"{self.protocol.name}: {len(todo)} of {self.protocol.n_positions} positions to acquire")
-            # always at position 0's spot: a resumed scan then measures the very reference the first run did
-            self._measure_reference(0, why="reference at the start of the scan")
+            if not self._start_reference(todo[0] if todo else -1):
+                return self._finish()
             for count, i in enumerate(todo):
                 if not self._gate(i):
                     return self._finish()
@@ -427,14 +427,15 @@ class ScanRunner:
                     self._measure_reference(i, why=f"scheduled re-calibration (every {every} positions)")
                 if not self._acquire_position(i):
                     return self._finish()
-            self._state = "done"
-            self._emit("done", -1, f"scan complete: {self.protocol.n_positions} positions", record=True)
+            self._state = ScanState.DONE
+            self._emit(EventKind.DONE, -1, f"scan complete: {self.protocol.n_positions} positions", record=True)
             return self._finish()
-        except Exception as err:
-            self._state = "failed"
+        except Exception as caught:
+            self._state = ScanState.FAILED
+            device, err = (caught.role, caught.error) if isinstance(caught, _DeviceFault) else (None, caught)
             reason = f"{type(err).__name__}: {err}"
             try:
-                self._emit("failed", -1, reason, record=True)
+                self._emit(EventKind.FAILED, -1, reason, record=True, device=device)
             except Exception:  # noqa: BLE001 - the file may be what failed; the first error matters
                 pass
             if isinstance(err, nlos_lab.NlosLabError):
@@ -449,7 +450,7 @@ class ScanRunner:
         else:       # never (re)opened, or a write was refused: what it held plus what was written since
             acquired = (self.resume_info.acquired if self.resume_info is not None else 0) + self._written
         return ScanOutcome(self.out_path, self._state, acquired, self.protocol.n_positions, self.events,
-                           reason or self._pause_reason if self._state == "paused" else reason)
+                           reason or self._pause_reason if self._state == ScanState.PAUSED else reason)
 
     def _prepare(self) -> None:
         bench, p = self.bench, self.protocol
@@ -472,7 +473,7 @@ class ScanRunner:
             self._writer = ScanWriter.open_existing(self.out_path)
         else:
             self._writer = ScanWriter.create(
-                self.out_path, self.setup, protocol=p.source, created=_now(),
+                self.out_path, self.setup, protocol=p.source, created=now_iso(),
                 software_version=nlos_lab.__version__, calibration_spot=bench.calibration_spot,
                 background=None if bench.dark_counts_per_bin is None else np.full(
                     (self.setup.n_pixels, self.setup.n_bins), bench.dark_counts_per_bin, np.float32),
@@ -492,22 +493,24 @@ class ScanRunner:
         """Between positions: honour pause and abort. False: stop the run here."""
         with self._cond:
             if self._abort_requested:
-                self._state = "aborted"
-                self._emit("aborted", position, "aborted by the operator before this position", record=True)
+                self._state = ScanState.ABORTED
+                self._emit(EventKind.ABORTED, position, "aborted by the operator before this position", record=True)
                 return False
             if self._pause_requested:
-                self._state = "paused"
-                self._emit("paused", position, self._pause_reason, record=True)
+                self._state = ScanState.PAUSED
+                cause, device, check = self._pause_why
+                self._emit(EventKind.PAUSED, position, self._pause_reason, record=True, cause=cause, device=device,
+                           reason=check)
                 if self.stop_when_paused:
                     return False
                 while self._pause_requested and not self._abort_requested:
                     self._cond.wait(0.1)
                 if self._abort_requested:
-                    self._state = "aborted"
-                    self._emit("aborted", position, "aborted while paused", record=True)
+                    self._state = ScanState.ABORTED
+                    self._emit(EventKind.ABORTED, position, "aborted while paused", record=True)
                     return False
-                self._state = "running"
-                self._emit("resumed", position, "resumed", record=True)
+                self._state = ScanState.RUNNING
+                self._emit(EventKind.RESUMED, position, "resumed", record=True)
         return True
 
     # acquisition ----------------------------------------------------------------------------------------
@@ -517,7 +520,7 @@ class ScanRunner:
         except (LimitError, InvalidParameterError):
             raise
         except DeviceError as err:
-            raise _DeviceFault(self.bench.galvo, err) from err
+            raise _DeviceFault(self.bench.galvo, DeviceRole.GALVO, err) from err
         if self.settle_s > 0:
             time.sleep(self.settle_s)
         try:
@@ -525,11 +528,11 @@ class ScanRunner:
         except (LimitError, InvalidParameterError):
             raise
         except DeviceError as err:
-            raise _DeviceFault(self.bench.camera, err) from err
-        self._emit("frame_acquired", position, f"frame {frame.index}"
+            raise _DeviceFault(self.bench.camera, DeviceRole.CAMERA, err) from err
+        self._emit(EventKind.FRAME_ACQUIRED, position, f"frame {frame.index}"
                    + (" (saturated pixels)" if frame.saturated else ""), image=frame.image)
         if frame.missed_trigger:
-            raise _Reject("the camera missed a laser trigger during the exposure")
+            raise _Reject("the camera missed a laser trigger during the exposure", RejectReason.MISSED_TRIGGER)
         return np.asarray(frame.image)
 
     def _measure(self, image: np.ndarray) -> SpotMeasurement:
@@ -553,17 +556,32 @@ class ScanRunner:
                     self._reference = SpotMeasurement(spot.time_s, float(np.mean([m.counts for m in ms])),
                                                       pixel, True)
                     jit = float(np.mean([m.time_s for m in ms])) - spot.time_s
-                    self._emit("reference", position, f"{why}: spot at pixel {pixel:.2f}, "
+                    self._emit(EventKind.REFERENCE, position, f"{why}: spot at pixel {pixel:.2f}, "
                                f"{self._reference.counts:.0f} counts, mean offset {jit * 1e12:.2f} ps",
                                jitter_s=jit, power=1.0, record=True)
                     return
                 msg = (f"re-calibration {attempt + 1}: calibration spot at pixel {pixel:.2f}, "
                        f"{pixel - spot.pixel:+.2f} px from the bench's pixel {spot.pixel}")
+                check = RejectReason.POINTING_SHIFT
             else:
                 msg = f"re-calibration {attempt + 1}: calibration spot not found"
-            self._emit("rejected", position, msg, record=True)
+                check = RejectReason.SPOT_NOT_FOUND
+            self._emit(EventKind.REJECTED, position, msg, record=True, reason=check)
         raise _PauseNeeded("laser pointing or calibration spot is off (see the last re-calibration events); "
-                           "realign the calibration spot, then resume")
+                           "realign the calibration spot, then resume", check)
+
+    def _start_reference(self, first: int) -> bool:
+        """The reference at the start of the scan. A spot that stays off pauses before position ``first`` (the
+        operator realigns, then resumes: the reference is measured again). False: the run stops (paused)."""
+        while True:
+            try:
+                # always at position 0's spot: a resumed scan then measures the very reference the first run did
+                self._measure_reference(0, why="reference at the start of the scan")
+                return True
+            except _PauseNeeded as need:
+                self._request_pause(str(need), PauseCause.CALIBRATION, check=need.check)
+                if not self._gate(first):
+                    return False
 
     def _frame_with_recovery(self, position: int) -> np.ndarray:
         """A frame at ``position``; device faults are recovered (reconnect) and retaken, bounded."""
@@ -573,31 +591,35 @@ class ScanRunner:
                 return self._frame(position)
             except _DeviceFault as fault:
                 if attempt == retries:
-                    raise fault.error from None
+                    raise fault from None      # the device gave up: the caller pauses (or fails) naming it
                 self._recover(position, fault)
             except _Reject as rej:
                 if attempt == retries:
-                    raise _PauseNeeded(str(rej)) from None
-                self._emit("retake", position, f"retake: {rej}", record=True)
+                    raise _PauseNeeded(str(rej), rej.check) from None
+                self._emit(EventKind.RETAKE, position, f"retake: {rej}", record=True, reason=rej.check)
         raise AssertionError("unreachable")
 
     def _recover(self, position: int, fault: _DeviceFault) -> None:
         """Reconnect the device that failed, re-arm the galvo, and go on (the frame is retaken)."""
-        dev, err = fault.device, fault.error
-        self._emit("fault", position, f"{dev.kind}: {type(err).__name__}: {err}", record=True)
+        dev, role, err = fault.device, fault.role, fault.error
+        self._emit(EventKind.FAULT, position, f"{dev.kind}: {type(err).__name__}: {err}", record=True, device=role)
         try:
             dev.reconnect()
         except DeviceError as again:
-            self._emit("fault", position, f"reconnect of the {dev.kind} failed: {again}", record=True)
+            self._emit(EventKind.FAULT, position, f"reconnect of the {dev.kind} failed: {again}", record=True,
+                       device=role)
             return
         if not self.bench.galvo.is_armed:
-            self.bench.galvo.arm()
-        self._emit("reconnected", position, f"{dev.kind} reconnected; retaking", record=True)
+            try:
+                self.bench.galvo.arm()
+            except DeviceError as err_arm:
+                raise _DeviceFault(self.bench.galvo, DeviceRole.GALVO, err_arm) from err_arm
+        self._emit(EventKind.RECONNECTED, position, f"{dev.kind} reconnected; retaking", record=True, device=role)
 
     def _acquire_position(self, i: int) -> bool:
         """Acquire position i until it passes the calibration checks. False: the run stops (paused)."""
         pol = self.protocol.calibration
-        self._emit("position_started", i, f"position {i + 1}/{self.protocol.n_positions}")
+        self._emit(EventKind.POSITION_STARTED, i, f"position {i + 1}/{self.protocol.n_positions}")
         retakes = 0
         failed_in_row = 0
         while True:
@@ -605,64 +627,84 @@ class ScanRunner:
                 image = self._frame_with_recovery(i)
                 m = self._measure(image)
                 ref = self._reference
-                verdict, recal = None, False
+                verdict, check, recal = None, None, False
                 if not m.found:
-                    verdict, recal = "calibration spot not found", True
+                    verdict, check, recal = "calibration spot not found", RejectReason.SPOT_NOT_FOUND, True
                 elif abs(m.pixel - ref.pixel) > pol.spot_shift_tolerance_px:
                     verdict = (f"pointing shift: calibration spot moved {m.pixel - ref.pixel:+.2f} px "
                                f"(tolerance {pol.spot_shift_tolerance_px:g} px); frame discarded")
-                    recal = True
+                    check, recal = RejectReason.POINTING_SHIFT, True
                 else:
                     jitter, power = m.time_s - ref.time_s, m.counts / ref.counts
-                    self._emit("calibration", i, f"jitter {jitter * 1e12:+.2f} ps, power {power:.3f}",
+                    self._emit(EventKind.CALIBRATION, i, f"jitter {jitter * 1e12:+.2f} ps, power {power:.3f}",
                                jitter_s=jitter, power=power)
                     if abs(jitter) > pol.jitter_tolerance_s:
                         verdict = (f"jitter {jitter * 1e12:+.2f} ps beyond the tolerance "
                                    f"{pol.jitter_tolerance_s * 1e12:g} ps")
+                        check = RejectReason.JITTER
                     elif abs(power - 1) > pol.power_tolerance:
                         verdict = f"power {power:.3f} outside 1 ± {pol.power_tolerance:g}"
+                        check = RejectReason.POWER
                     if verdict is not None:
                         failed_in_row += 1
                         recal = failed_in_row >= 2
                 if verdict is None:
                     self._writer.write_position(i, image, jitter_s=jitter, power=power)
                     self._written += 1
-                    self._emit("accepted", i, f"position {i} written", jitter_s=jitter, power=power,
+                    self._emit(EventKind.ACCEPTED, i, f"position {i} written", jitter_s=jitter, power=power,
                                image=image, record=True)
                     return True
-                self._emit("rejected", i, verdict, jitter_s=m.time_s - ref.time_s if m.found else math.nan,
-                           power=m.counts / ref.counts if m.found else math.nan, record=True)
+                self._emit(EventKind.REJECTED, i, verdict, jitter_s=m.time_s - ref.time_s if m.found else math.nan,
+                           power=m.counts / ref.counts if m.found else math.nan, record=True, reason=check)
                 retakes += 1
                 if retakes > pol.max_retakes:
                     raise _PauseNeeded(f"position {i}: {retakes - 1} retakes did not pass the calibration "
-                                       f"checks (last: {verdict})")
+                                       f"checks (last: {verdict})", check)
                 if recal:
                     self._measure_reference(i, why=f"re-calibration after: {verdict}")
-                self._emit("retake", i, f"retake {retakes} of position {i}", record=True)
+                self._emit(EventKind.RETAKE, i, f"retake {retakes} of position {i}", record=True, reason=check)
             except _PauseNeeded as need:
-                self.pause(str(need))
+                self._request_pause(str(need), PauseCause.CALIBRATION, check=need.check)
                 if not self._gate(i):
                     return False
                 retakes = failed_in_row = 0
-            except DeviceError as err:
-                self.pause(f"position {i}: {type(err).__name__}: {err}")
+            except (_DeviceFault, DeviceError) as caught:
+                role, err = (caught.role, caught.error) if isinstance(caught, _DeviceFault) else (None, caught)
+                self._request_pause(f"position {i}: {type(err).__name__}: {err}", PauseCause.DEVICE, device=role)
                 if not self._gate(i):
                     return False
                 retakes = failed_in_row = 0
+
+
+def _record_text(text: str, n_bytes: int) -> bytes:
+    """``text`` for a fixed-size field of the event record: UTF-8, cut to ``n_bytes`` at a character boundary
+    (ASCII text is stored exactly as it reads; a sign such as ± would not fit numpy's ASCII conversion)."""
+    return str(text).encode()[:n_bytes].decode(errors="ignore").encode()
 
 
 class _Reject(Exception):
-    """A frame that cannot be used (e.g. a missed trigger): retake it."""
+    """A frame that cannot be used (e.g. a missed trigger): retake it. ``check``: which check it failed."""
+
+    def __init__(self, message: str, check: RejectReason):
+        super().__init__(message)
+        self.check = check
 
 
 class _PauseNeeded(Exception):
-    """The scan cannot go on without the operator: pause with this reason."""
+    """The scan cannot go on without the operator: pause with this reason (``check``: the failed check)."""
+
+    def __init__(self, message: str, check: RejectReason | None = None):
+        super().__init__(message)
+        self.check = check
 
 
 class _DeviceFault(Exception):
-    def __init__(self, device, error: DeviceError):
+    """A device operation failed: which device (its interface and its role on the bench) and the error."""
+
+    def __init__(self, device, role: DeviceRole, error: DeviceError):
         super().__init__(str(error))
         self.device = device
+        self.role = role
         self.error = error
 
 

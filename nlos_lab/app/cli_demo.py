@@ -39,6 +39,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from nlos_lab.acquisition.events import EventKind, ScanState
     from nlos_lab.acquisition.protocols import load_protocol
     from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.app.bench import open_bench
@@ -47,7 +48,7 @@ def run(args) -> int:
     from nlos_lab.io.scanfile import read_scan
     from nlos_lab.progress import ProgressBar
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
-    from nlos_lab.reconstruct.kernels.gather import selected_kernel
+    from nlos_lab.reconstruct.kernels.selection import selected_kernel
     from nlos_lab.reconstruct.live import LiveReconstruction
     from nlos_lab.reconstruct.ply import write_ply
 
@@ -77,14 +78,14 @@ def run(args) -> int:
             stopper.attach(runner, signals)
 
             def on_event(ev):
-                if ev.kind == "started":
+                if ev.kind == EventKind.STARTED:
                     state["live"] = LiveReconstruction(runner.setup, usable_pixels=bench.calibration_spot.pixel_mask(
                         runner.setup.n_pixels), params=params)
-                elif ev.kind == "accepted":
+                elif ev.kind == EventKind.ACCEPTED:
                     state["live"].submit(ev.position, runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
                     state["done"] += 1
                     bar(state["done"], protocol.n_positions)
-                elif ev.kind in ("rejected", "fault", "paused", "failed"):
+                elif ev.kind in (EventKind.REJECTED, EventKind.FAULT, EventKind.PAUSED, EventKind.FAILED):
                     print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
             runner.on_event = on_event
@@ -101,7 +102,7 @@ def run(args) -> int:
                  if scan_path.exists() else ""), file=sys.stderr)
         return 130
     live = state["live"].close() if state["live"] is not None else None
-    if outcome.state != "done":
+    if outcome.state != ScanState.DONE:
         raise NlosLabError(f"the demo scan ended {outcome.state}: {outcome.reason}")
     t_scan = time.perf_counter() - t0
     if live is not None:

@@ -100,18 +100,21 @@ def run(args) -> int:
 
 
 def _scan(args, protocol, out: Path, seed: int, info) -> int:
+    from nlos_lab.acquisition.events import EventKind, ScanState
     from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.progress import ProgressBar
 
     bar = ProgressBar("scanning", protocol.n_positions, unit="positions")
     already = info.acquired if info is not None else 0
     done = [0]
+    shown = (EventKind.REJECTED, EventKind.RETAKE, EventKind.FAULT, EventKind.RECONNECTED, EventKind.PAUSED,
+             EventKind.REFERENCE, EventKind.FAILED)
 
     def on_event(ev):
-        if ev.kind == "accepted":
+        if ev.kind == EventKind.ACCEPTED:
             done[0] += 1
             bar(done[0] + already, protocol.n_positions)
-        elif ev.kind in ("rejected", "retake", "fault", "reconnected", "paused", "reference", "failed"):
+        elif ev.kind in shown:
             print(f"  [{ev.kind}] position {ev.position}: {ev.message}", file=sys.stderr)
 
     hint = _resume_hint(args, out)
@@ -130,13 +133,13 @@ def _scan(args, protocol, out: Path, seed: int, info) -> int:
               + (f"; finish it with: {hint}" if out.exists() else ""), file=sys.stderr)
         return 130
     summary = f"{outcome.acquired}/{outcome.positions} positions in {out}"
-    if outcome.state == "done":
+    if outcome.state == ScanState.DONE:
         print(f"scan complete: {summary}")
         return 0
-    if outcome.state == "paused":
+    if outcome.state == ScanState.PAUSED:
         print(f"scan paused ({outcome.reason}): {summary}; finish it with: {hint}", file=sys.stderr)
         return EXIT_PAUSED
-    if outcome.state == "aborted":
+    if outcome.state == ScanState.ABORTED:
         print(f"scan aborted: {summary}; finish it with: {hint}", file=sys.stderr)
         return EXIT_ABORTED
     if not out.exists():

@@ -6,6 +6,10 @@
         result = run_protocol("preview", bench, out="preview.h5", on_event=print)
     print(result.outcome.state, result.scan.acquired.sum())
 
+Events and outcomes carry enums (:mod:`nlos_lab.acquisition.events`; this module imports them too): ``EventKind``,
+``ScanState``, and for a listener ``ScanEvent.device`` (``DeviceRole``), ``.reason`` (``RejectReason``) and
+``.cause`` (``PauseCause``); each equals its old string (``ev.kind == "accepted"`` still holds).
+
 Benches are opened by :mod:`nlos_lab.app.bench` (the same path as the command line and the GUI);
 ``nlos_lab.scripting`` re-exports this module.
 """
@@ -15,8 +19,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from nlos_lab.acquisition.events import (  # noqa: F401 - a script filters events with these
+    DeviceRole,
+    EventKind,
+    PauseCause,
+    RejectReason,
+    ScanEvent,
+    ScanState,
+)
 from nlos_lab.acquisition.protocols import Protocol, load_protocol
-from nlos_lab.acquisition.sequencer import Bench, ScanEvent, ScanOutcome, ScanRunner, read_resume_info
+from nlos_lab.acquisition.sequencer import Bench, ScanOutcome, ScanRunner, read_resume_info
 from nlos_lab.app import bench
 from nlos_lab.errors import SequencerError
 from nlos_lab.geometry import Setup

@@ -70,15 +70,6 @@ def capture_format(path) -> str:
                       "capture (no 'H' dataset)")
 
 
-def load_capture(path, *, swmr: bool = False) -> Scan:
-    """Read a capture in either format: an nlos-lab scan file or a y-tal HDF5 capture."""
-    if capture_format(path) == "y-tal":
-        return read_ytal(path)
-    from nlos_lab.io.scanfile import read_scan
-
-    return read_scan(path, swmr=swmr)
-
-
 # --- reading ---------------------------------------------------------------------------------------------------
 
 def _get(h5: h5py.File, key: str):

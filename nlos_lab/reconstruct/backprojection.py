@@ -20,8 +20,7 @@ import numpy as np
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import Setup
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.kernels.gather import kernel_layout, selected_kernel
-from nlos_lab.reconstruct.kernels.selection import layout_images, run_kernel
+from nlos_lab.reconstruct.kernels.selection import kernel_layout, layout_images, run_kernel, selected_kernel
 from nlos_lab.reconstruct.measurements import (
     check_batch,
     check_factor,

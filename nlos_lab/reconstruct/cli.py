@@ -130,7 +130,7 @@ def _fail(message: str, code: int) -> int:
 
 
 def run(args) -> int:
-    from nlos_lab.reconstruct.kernels.gather import selected_kernel
+    from nlos_lab.reconstruct.kernels.selection import selected_kernel
     from nlos_lab.reconstruct.pipeline import reconstruct
     from nlos_lab.reconstruct.ply import write_ply
     from nlos_lab.reconstruct.recfile import write_reconstruction
@@ -153,7 +153,7 @@ def run(args) -> int:
     if problem:
         return _fail(problem, EXIT_BAD_INPUT)
     try:
-        from nlos_lab.io.ytal import load_capture
+        from nlos_lab.io.capture import load_capture
         scan = load_capture(args.scan)
     except (NlosLabError, OSError) as err:
         return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)

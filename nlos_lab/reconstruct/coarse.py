@@ -10,7 +10,8 @@ response (3 FWHM) and the measured jitter.
 
 The search volume of the coarse pass is the paper's 40 cm cube in front of the wall (laterally centred on
 the laser spots and pixels, from the wall out to 40 cm along its normal), cut down to the bounding box of
-its reachable voxels.
+its reachable voxels; for a wider wall in use (imported captures) the cube is as wide as that
+wall (:func:`coarse_search_extent`, used for every scan).
 
 The object: voxels of the coarse confidence at or above a threshold. Their confidence-weighted principal
 axes orient the fine grid: w is the principal axis closest to the wall normal (flipped to face away from
@@ -127,6 +128,29 @@ def reach_depth_m(setup: Setup, jitter_s=None) -> float:
     _, w_hi = window_path_range(setup, jitter_s)
     r4 = np.linalg.norm(setup.wall_pixels - setup.camera_origin, axis=1)
     return max(0.0, (w_hi - float(setup.r1().min()) - float(r4.min())) / 2.0)
+
+
+def capture_search_size_m(setup: Setup, minimum_m: float = 0.40) -> tuple[float, float, float]:
+    """Size (m) of the coarse pass's search cube for a capture: the paper's 40 cm, or the wall area in use.
+
+    Imported captures (y-tal, paired scanners) often use relay walls of a metre or more; the search volume
+    then spans the wall area in use laterally and as far from the wall. For the lab's own bench (laser
+    spots and pixels within 36 cm) it is the paper's 40 cm cube, unchanged.
+    """
+    pts = np.concatenate([setup.laser_spots, setup.wall_pixels])
+    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0)))
+    size = max(float(minimum_m), extent)
+    return (size, size, size)
+
+
+def coarse_search_extent(setup: Setup, coarse_voxel_m: float) -> tuple[tuple[float, float, float], float]:
+    """The coarse pass's search cube (m) and voxel size (m) for ``setup``.
+
+    The cube is :func:`capture_search_size_m`; its voxels are ``coarse_voxel_m`` or wider, so the cube keeps
+    at most the paper's 40 cm / 8 mm = 50 voxels a side (unchanged for the lab's own bench).
+    """
+    size = capture_search_size_m(setup)
+    return size, max(float(coarse_voxel_m), size[0] / 50.0)
 
 
 def search_grid(setup: Setup, voxel_size: float, *, size_m=SEARCH_SIZE_M, jitter_s=None) -> VoxelGrid:

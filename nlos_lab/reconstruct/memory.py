@@ -28,7 +28,8 @@ import os
 from dataclasses import dataclass, field
 
 from nlos_lab.errors import MemoryBudgetError
-from nlos_lab.reconstruct.kernels.gather import kernel_layout, time_major_rows, time_major_stride
+from nlos_lab.reconstruct.kernels.layouts import time_major_rows, time_major_stride
+from nlos_lab.reconstruct.kernels.selection import kernel_layout
 from nlos_lab.reconstruct.kernels.window import window_row
 
 BYTES_PER_VOXEL = 64          # float64 stages and temporaries per voxel: 56–60 measured (module docstring)

@@ -221,7 +221,7 @@ class PhasorBackprojector:
 
         min_chunk = 1
         if self.paired:
-            from nlos_lab.reconstruct.paired import MIN_CHUNK
+            from nlos_lab.reconstruct.kernels.paired import MIN_CHUNK
             min_chunk = MIN_CHUNK
         add_scan_in_chunks(self, scan, chunk=chunk, progress=progress, min_chunk=min_chunk)
 

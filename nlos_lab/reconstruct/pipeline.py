@@ -13,6 +13,7 @@ from nlos_lab.reconstruct.adaptive import refine
 from nlos_lab.reconstruct.backprojection import backproject_scan
 from nlos_lab.reconstruct.coarse import (
     check_box_reach,
+    coarse_search_extent,
     extent_voxels,
     fine_grid,
     masked_voxels,
@@ -21,7 +22,7 @@ from nlos_lab.reconstruct.coarse import (
 )
 from nlos_lab.reconstruct.filters import apply_filter, confidence
 from nlos_lab.reconstruct.grid import VoxelGrid, wall_frame
-from nlos_lab.reconstruct.kernels.gather import selected_kernel
+from nlos_lab.reconstruct.kernels.selection import selected_kernel
 from nlos_lab.reconstruct.measurements import check_image
 from nlos_lab.reconstruct.memory import check_fits, pass_estimate
 from nlos_lab.reconstruct.params import ReconParams
@@ -205,7 +206,6 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
     else:
         t0 = time.perf_counter()
         # captures imported from y-tal may span a wider relay wall: the search cube covers it
-        from nlos_lab.reconstruct.paired import coarse_search_extent
         search_size_m, coarse_voxel_m = coarse_search_extent(setup, params.coarse_voxel_m)
         search = search_grid(setup, coarse_voxel_m, jitter_s=scan.jitter_s[positions], size_m=search_size_m)
         if progress is not None:

@@ -2,7 +2,7 @@
 
 :class:`PreparedScan` holds the acquired positions of a scan corrected (background, flat field, power:
 ``Scan.corrected_image``), with the calibration-spot pixels dropped, pixels grouped and time bins summed
-as in :mod:`measurements`, laid out and zero padded as the selected kernel reads them (:func:`kernel.kernel_layout`:
+as in :mod:`measurements`, laid out and zero padded as the selected kernel reads them (:func:`selection.kernel_layout`:
 time-major for the gather kernel, pixel-major rows with wide padding for the window kernel), in float32.
 It is built one position at a time, so building it needs the stack itself (≈ the raw data's size,
 4 bytes per pixel group and bin) plus one position's working copies, whatever the number of positions.
@@ -19,15 +19,9 @@ import numba
 import numpy as np
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernels.gather import (
-    PAD_FRONT,
-    TILE_U,
-    TILE_V,
-    kernel_layout,
-    time_major_rows,
-    time_major_stride,
-)
-from nlos_lab.reconstruct.kernels.selection import run_kernel
+from nlos_lab.reconstruct.kernels.gather import TILE_U, TILE_V
+from nlos_lab.reconstruct.kernels.layouts import PAD_FRONT, time_major_rows, time_major_stride
+from nlos_lab.reconstruct.kernels.selection import kernel_layout, run_kernel
 from nlos_lab.reconstruct.kernels.window import EXTRA, window_row
 from nlos_lab.reconstruct.measurements import check_factor, check_image, check_jitter, pixel_groups
 
@@ -106,7 +100,7 @@ class PreparedScan:
                     tile_v: int = TILE_V, chunk: int | None = None, progress=None) -> None:
         """Add every prepared position to ``heat`` (float64, flat over ``grid``), ``chunk`` positions per
         kernel call (each call adds its positions' contributions in order, as :class:`Backprojector`
-        does), only over ``tiles`` if given (see :func:`kernel.all_tiles`)."""
+        does), only over ``tiles`` if given (see :func:`kernels.gather.all_tiles`)."""
         n = len(self.positions)
         step = n if chunk is None else max(1, int(chunk))
         for start in range(0, n, step):

@@ -313,8 +313,7 @@ def known_pass_estimates(scan, params, box):
     setup = scan.setup
     positions = check_scan_data(scan)
     if box is None:
-        from nlos_lab.reconstruct.coarse import search_grid
-        from nlos_lab.reconstruct.paired import coarse_search_extent
+        from nlos_lab.reconstruct.coarse import coarse_search_extent, search_grid
 
         size_m, coarse_voxel_m = coarse_search_extent(setup, params.coarse_voxel_m)
         grid = search_grid(setup, coarse_voxel_m, jitter_s=scan.jitter_s[positions], size_m=size_m)
@@ -382,7 +381,7 @@ def run_task(task: SweepTask, *, budget_bytes: int | None = None, budget_source:
 
 
 def _run_task(task: SweepTask, row: dict, budget_bytes, budget_source, where) -> None:
-    from nlos_lab.io.ytal import load_capture
+    from nlos_lab.io.capture import load_capture
     from nlos_lab.reconstruct.memory import available_bytes
     from nlos_lab.reconstruct.recfile import read_reconstruction
 

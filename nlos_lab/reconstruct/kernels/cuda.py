@@ -1,10 +1,10 @@
 """The backprojection kernel for NVIDIA GPUs (numba.cuda), optional: the CPU kernel stays the default.
 
-Same definition and the same split of the arithmetic as :mod:`kernel` (see its docstring): for a voxel s,
+Same definition and the same split of the arithmetic as :mod:`gather` (see its docstring): for a voxel s,
 ``x = A_i + B_j`` with ``A_i = (r1_i + r2_i + R)/(c·dt) + (jitter_i − t0)/dt − 0.5 + PAD_FRONT`` and
 ``B_j = (r3_j + r4_j − R)/(c·dt)``, R the smallest ``r3 + r4`` of the voxel, computed in float64 and used
 in float32; the image is interpolated linearly between bin centres with zeros outside the window (the
-padded pixel-major images of :func:`kernel.pad_images`, clamped into [0, T + 1]); the pixel sum of one
+padded pixel-major images of :func:`layouts.pad_images`, clamped into [0, T + 1]); the pixel sum of one
 (voxel, laser) is a float32 partial sum added with weight ``r2^α`` into a float64 accumulator.
 
 One GPU thread per voxel; neighbouring threads are neighbouring voxels along w, whose paths differ by a
@@ -24,7 +24,7 @@ import numpy as np
 from numba import cuda
 
 from nlos_lab.geometry import C_M_PER_S
-from nlos_lab.reconstruct.kernels.gather import PAD_FRONT, pad_images, padded_row_stride
+from nlos_lab.reconstruct.kernels.layouts import PAD_FRONT, pad_images, padded_row_stride
 from nlos_lab.reconstruct.measurements import check_bin_offsets
 
 MAX_LASERS = 64          # lasers per launch (local arrays need a size known when compiling)

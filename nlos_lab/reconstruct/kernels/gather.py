@@ -1,5 +1,8 @@
 """The backprojection kernel (numba), in gather form.
 
+The image layouts it reads are in :mod:`layouts`; which kernel runs, and its typed front end, in
+:mod:`selection`.
+
 For every voxel centre s, every laser position i and every (grouped) pixel j, the photon path
 through s is ``D = r1_i + |L_i − s| + |s − w_j| + r4_j``. It is recorded at time ``D/c + jitter_i``
 (the scan's jitter: corrected time = t − jitter), i.e. at the fractional bin position
@@ -35,7 +38,7 @@ voxels inside, so those bins stay in cache while the tile's voxels use them.
 
 Memory layout: the inner loop is a gather (two loads per update, bins k and k + 1 of pixel j), so its
 speed is set by how many cache lines the gathered lanes touch. The kernel reads the images **time-major**
-(:func:`time_major_images`: ``(N, T + 3, P')``, pixels contiguous): the vector lanes are consecutive
+(:func:`layouts.time_major_images`: ``(N, T + 3, P')``, pixels contiguous): the vector lanes are consecutive
 pixels, whose paths differ by about a bin, so their loads often share cache lines, and bin k + 1 is one
 row further. Indices are 32-bit and read through :func:`load_at` (no negative-index wrap-around test, so
 LLVM emits 32-bit-index ``vgatherdps`` instead of 64-bit-index gathers with a fix-up per lane). The
@@ -47,7 +50,6 @@ the same loads and no arithmetic (the practical ceiling).
 from __future__ import annotations
 
 import math
-import os
 
 import numba
 import numpy as np
@@ -56,78 +58,14 @@ from numba.core import types
 from numba.core.extending import intrinsic
 
 from nlos_lab import jit_cache
-from nlos_lab.errors import InvalidParameterError
+from nlos_lab.reconstruct.kernels.jit_settings import FASTMATH
+from nlos_lab.reconstruct.kernels.layouts import PAD_FRONT
 
 # numba's cache directory for this source version, chosen before the cached kernels below are defined
 jit_cache.configure()
 
-PAD_FRONT = 1
-PAD_BACK = 2
 TILE_U = 16
 TILE_V = 16
-INDEX_LIMIT = 2**31 - 1        # the kernel's image indices are int32
-
-# No 'nnan'/'ninf': the data are checked finite before they get here, but the clamps must keep their
-# IEEE meaning. Reassociation lets LLVM vectorise the pixel sum.
-FASTMATH = {"nsz", "arcp", "contract", "reassoc", "afn"}
-
-
-def padded_row_stride(n_bins: int) -> int:
-    """Row length of the padded images (T + 3 rounded up to 16 floats for aligned rows)."""
-    return ((n_bins + PAD_FRONT + PAD_BACK + 15) // 16) * 16
-
-
-def pad_images(images: np.ndarray) -> np.ndarray:
-    """(N, P, T) float images → (N, P·stride) float32, zero padded as the kernel needs."""
-    n, p, t = images.shape
-    stride = padded_row_stride(t)
-    out = np.zeros((n, p, stride), dtype=np.float32)
-    out[:, :, PAD_FRONT:PAD_FRONT + t] = images
-    return out.reshape(n, p * stride)
-
-
-def time_major_rows(n_bins: int) -> int:
-    """Rows (time samples) of the time-major images: T plus one zero bin in front and two behind."""
-    return n_bins + PAD_FRONT + PAD_BACK
-
-
-def time_major_stride(n_pixels: int) -> int:
-    """Row length (pixels) of the time-major images, rounded up to 16 floats for aligned rows."""
-    return ((n_pixels + 15) // 16) * 16
-
-
-def time_major_images(images: np.ndarray) -> np.ndarray:
-    """(N, P, T) images → (N, (T + 3)·P') float32, time-major, zero padded as the kernel reads them.
-
-    Row r of position n holds bin r − 1 of every pixel (rows 0, T + 1 and T + 2 are zeros).
-    """
-    n, p, t = images.shape
-    stride = time_major_stride(p)
-    out = np.zeros((n, time_major_rows(t), stride), dtype=np.float32)
-    out[:, PAD_FRONT:PAD_FRONT + t, :p] = np.swapaxes(images, 1, 2)
-    return out.reshape(n, -1)
-
-
-@numba.njit(parallel=True, nogil=True, cache=True)
-def copy_padded_rows(src, n_pix, n_bins, src_t, src_j, src_off, out, out_t, out_j, out_off):
-    """Copy rows r = 0 … T + 2 of every pixel's padded time axis (PAD_FRONT zero, T bins, PAD_BACK zeros)
-    between image layouts: sample (r, j) of position i sits at ``off + r·t + j·j_step`` in each (the
-    time-major layout has t = row stride, j_step = 1; the pixel-major ones t = 1, j_step = row length)."""
-    rows = n_bins + PAD_FRONT + PAD_BACK
-    for i in numba.prange(src.shape[0]):
-        for j in range(n_pix):
-            for r in range(rows):
-                out[i, out_off + r * out_t + j * out_j] = src[i, src_off + r * src_t + j * src_j]
-
-
-def time_major_from_padded(padded: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
-    """The time-major images from :func:`pad_images`' pixel-major ones (same values, same zero padding)."""
-    stride = time_major_stride(n_pixels)
-    rows = time_major_rows(n_bins)
-    out = np.zeros((padded.shape[0], rows * stride), dtype=np.float32)
-    copy_padded_rows(np.ascontiguousarray(padded, dtype=np.float32), int(n_pixels), int(n_bins), 1,
-                     int(padded_row_stride(n_bins)), 0, out, int(stride), 1, 0)
-    return out
 
 
 @intrinsic
@@ -237,7 +175,7 @@ def backproject_tiles(heat, origin, axes, voxel_size, shape, laser_spots, r1, a_
     :func:`all_tiles`; tiles must not overlap) in ``heat`` (float64, flat, C order over ``shape``).
 
     ``a_offset_bins[i]`` = (jitter_i − time_start)/time_bin − 0.5 + PAD_FRONT, per laser.
-    ``images`` (N, (T + 3)·stride) float32 time-major (see :func:`time_major_images`), ``stride`` its
+    ``images`` (N, (T + 3)·stride) float32 time-major (see :func:`layouts.time_major_images`), ``stride`` its
     row length in pixels; ``inv_c_dt`` = 1/(c·time_bin).
     """
     n_las = laser_spots.shape[0]
@@ -279,37 +217,3 @@ def kernel_args(grid, laser_spots, r1, jitter_s, pixels, r4, time_start_s: float
             np.ascontiguousarray(laser_spots, dtype=np.float64), np.ascontiguousarray(r1, dtype=np.float64),
             np.ascontiguousarray(a_offset), np.ascontiguousarray(pixels, dtype=np.float64),
             np.ascontiguousarray(r4, dtype=np.float64))
-
-
-KERNEL_ENV = "NLOS_KERNEL"     # "window", "gather" or unset (window where the CPU has AVX-512F)
-KERNELS = ("window", "gather")
-
-
-def selected_kernel(requested: str | None = None) -> str:
-    """Which backprojection kernel runs: ``requested``, else $NLOS_KERNEL, else the window kernel
-    (:mod:`window_kernel`) on CPUs with AVX-512F and this module's gather kernel elsewhere."""
-    from nlos_lab.reconstruct.kernels.simd import avx512_available
-
-    name = requested if requested is not None else (os.environ.get(KERNEL_ENV) or None)
-    if name is None:
-        return "window" if avx512_available() else "gather"
-    if name not in KERNELS:
-        raise InvalidParameterError(f"unknown backprojection kernel {name!r} (from "
-                                    f"{'the call' if requested else KERNEL_ENV}); allowed: {', '.join(KERNELS)}")
-    if name == "window" and not avx512_available():
-        raise InvalidParameterError("the window kernel needs a CPU with AVX-512F, which numba does not see here; "
-                                    f"use the gather kernel ({KERNEL_ENV}=gather)")
-    return name
-
-
-LAYOUTS = ("pixel-major", "time-major", "window")
-
-
-def kernel_layout(kernel: str | None = None) -> str:
-    """The image layout the selected kernel reads: "window" (:func:`window_kernel.window_images`) or
-    "time-major" (:func:`time_major_images`); callers that prepare images build them in it."""
-    return "window" if selected_kernel(kernel) == "window" else "time-major"
-
-
-def time_rows_too_large(n_bins: int, stride: int) -> bool:
-    return time_major_rows(n_bins) * stride > INDEX_LIMIT

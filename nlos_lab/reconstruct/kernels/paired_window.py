@@ -2,7 +2,7 @@
 
 Same sum as :func:`paired.backproject_paired_tiles` (the path of measurement n through voxel s, its
 fractional bin ``x = a_n + (r2 + r3)/(c·dt)``, the transient linearly interpolated there, weight r2·r3),
-organised as the streak window kernel (:mod:`window_kernel`) organises its own:
+organised as the streak window kernel (:mod:`window`) organises its own:
 
 * **Groups of 16 voxels** (4 × 4 in (u, v) at one w) are the vector lanes. For one measurement the 16 paths
   of a group differ by a few bins, so every lane's sample lies in 32 consecutive bins of the measurement's
@@ -18,7 +18,7 @@ organised as the streak window kernel (:mod:`window_kernel`) organises its own:
   Where the bound does not fit the window (2·half span + 1 ≥ 31 bins: coarse voxels at fine bins) the whole
   call runs on the gather kernel (:func:`window_fits`). A measurement whose window lies wholly before or
   after the transient is skipped (it reads only zeros).
-* **Rows in the window layout** (:func:`window_kernel.window_images`): 32 zeros before the padded row and
+* **Rows in the window layout** (:func:`window.window_images`): 32 zeros before the padded row and
   34 or more after it, so every window that can touch a measured bin lies inside the row.
 * Measurements in blocks of :data:`BLOCK`: per block, the 16 groups of a 16 × 16 tile take turns,
   reading the same rows from cache; a group's sum over a block accumulates in float32 and is added to the
@@ -38,7 +38,9 @@ from numba.core import cgutils, types
 from numba.core.extending import intrinsic
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernels.gather import FASTMATH, PAD_BACK, PAD_FRONT, voxel_centre
+from nlos_lab.reconstruct.kernels.gather import voxel_centre
+from nlos_lab.reconstruct.kernels.jit_settings import FASTMATH, IR_FLAGS
+from nlos_lab.reconstruct.kernels.layouts import PAD_BACK, PAD_FRONT
 from nlos_lab.reconstruct.kernels.simd import LANES, WINDOW
 from nlos_lab.reconstruct.kernels.window import EXTRA, window_row
 
@@ -54,11 +56,11 @@ _I32 = ir.IntType(32)
 _I64 = ir.IntType(64)
 _V16F = ir.VectorType(_F32, LANES)
 _V16I = ir.VectorType(_I32, LANES)
-_FAST = ("contract",)
+_FAST = IR_FLAGS
 
 
 def window_rows(padded: np.ndarray, n_bins: int) -> np.ndarray:
-    """(M, row) float32 rows of :func:`window_kernel.window_images` from :func:`kernel.pad_images`' (M, stride)."""
+    """(M, row) float32 rows of :func:`window.window_images` from :func:`layouts.pad_images`' (M, stride)."""
     padded = np.asarray(padded, dtype=np.float32).reshape(-1, np.shape(padded)[-1])
     used = PAD_FRONT + int(n_bins) + PAD_BACK
     out = np.zeros((padded.shape[0], window_row(int(n_bins))), dtype=np.float32)
@@ -238,7 +240,7 @@ def backproject_paired_windows(heat, origin, axes, voxel_size, shape, n_meas, la
     Arguments as :func:`paired.backproject_paired_tiles`, except the spots, given as :func:`spot_terms` of the
     float32 laser and sensor spots (``las``, ``sen``, (3, M')), ``a_bins`` padded as
     :func:`padded_offsets` (``n_meas`` = M measurements), and ``images``: the M rows of ``row_len`` floats
-    of :func:`window_kernel.window_images`, flat; ``half_span`` from :func:`group_half_span`, for which
+    of :func:`window.window_images`, flat; ``half_span`` from :func:`group_half_span`, for which
     :func:`window_fits` must hold.
     """
     nu, nv, nw = shape[0], shape[1], shape[2]

@@ -1,32 +1,59 @@
-"""The typed front end of the backprojection kernels: one call that runs the selected kernel.
+"""Which backprojection kernel runs, and the typed front end that runs it.
 
+:func:`selected_kernel` picks the kernel (the call's choice, else $NLOS_KERNEL, else the window kernel on
+CPUs with AVX-512F), :func:`kernel_layout` the image layout it reads, and :func:`run_kernel` runs it.
 The gather kernel lives in :mod:`nlos_lab.reconstruct.kernels.gather`, the window kernel in
-:mod:`nlos_lab.reconstruct.kernels.window` (which builds on the gather kernel's padding and voxel helpers);
-this module sits above both, so that neither needs the other at call time and the two stay free of an
-import circle. It converts images between the layouts and refuses, in Python, what no kernel may see.
+:mod:`nlos_lab.reconstruct.kernels.window` (which builds on the image layouts of
+:mod:`nlos_lab.reconstruct.kernels.layouts` and the gather kernel's voxel helpers); this module sits above
+both, so that neither needs the other at call time and the two stay free of an import circle. It converts
+images between the layouts and refuses, in Python, what no kernel may see.
 """
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.reconstruct.kernels import window as W
-from nlos_lab.reconstruct.kernels.gather import (
+from nlos_lab.reconstruct.kernels.gather import TILE_U, TILE_V, all_tiles, backproject_tiles, kernel_args
+from nlos_lab.reconstruct.kernels.layouts import (
     INDEX_LIMIT,
     LAYOUTS,
-    TILE_U,
-    TILE_V,
-    all_tiles,
-    backproject_tiles,
-    kernel_args,
-    selected_kernel,
     time_major_from_padded,
     time_major_images,
     time_major_stride,
     time_rows_too_large,
 )
 from nlos_lab.reconstruct.measurements import check_bin_offsets
+
+KERNEL_ENV = "NLOS_KERNEL"     # "window", "gather" or unset (window where the CPU has AVX-512F)
+KERNELS = ("window", "gather")
+
+
+def selected_kernel(requested: str | None = None) -> str:
+    """Which backprojection kernel runs: ``requested``, else $NLOS_KERNEL, else the window kernel
+    (:mod:`window`) on CPUs with AVX-512F and the gather kernel (:mod:`gather`) elsewhere."""
+    from nlos_lab.reconstruct.kernels.simd import avx512_available
+
+    name = requested if requested is not None else (os.environ.get(KERNEL_ENV) or None)
+    if name is None:
+        return "window" if avx512_available() else "gather"
+    if name not in KERNELS:
+        raise InvalidParameterError(f"unknown backprojection kernel {name!r} (from "
+                                    f"{'the call' if requested else KERNEL_ENV}); allowed: {', '.join(KERNELS)}")
+    if name == "window" and not avx512_available():
+        raise InvalidParameterError("the window kernel needs a CPU with AVX-512F, which numba does not see here; "
+                                    f"use the gather kernel ({KERNEL_ENV}=gather)")
+    return name
+
+
+def kernel_layout(kernel: str | None = None) -> str:
+    """The image layout the selected kernel reads: "window" (:func:`window.window_images`) or
+    "time-major" (:func:`layouts.time_major_images`); callers that prepare images build them in it."""
+    return "window" if selected_kernel(kernel) == "window" else "time-major"
 
 
 def layout_images(images: np.ndarray, layout: str) -> np.ndarray:
@@ -44,11 +71,11 @@ def run_kernel(heat: np.ndarray, grid, laser_spots, r1, jitter_s, pixels, r4, im
                kernel: str | None = None) -> int:
     """Typed front end of the backprojection kernels; ``heat`` (float64, flat) is updated in place.
 
-    ``images`` in ``layout``: "pixel-major" (:func:`kernel.pad_images`), "time-major"
-    (:func:`kernel.time_major_images`) or "window" (:func:`window_kernel.window_images`); images not in the
-    selected kernel's layout (:func:`kernel.kernel_layout`) are converted here, so callers that backproject
-    often prepare them in it. ``tiles``: only these tiles (see :func:`kernel.all_tiles`; default every tile
-    of the grid). ``kernel``: see :func:`kernel.selected_kernel`. Returns the number of (voxel group, laser)
+    ``images`` in ``layout``: "pixel-major" (:func:`layouts.pad_images`), "time-major"
+    (:func:`layouts.time_major_images`) or "window" (:func:`window.window_images`); images not in the
+    selected kernel's layout (:func:`kernel_layout`) are converted here, so callers that backproject
+    often prepare them in it. ``tiles``: only these tiles (see :func:`gather.all_tiles`; default every tile
+    of the grid). ``kernel``: see :func:`selected_kernel`. Returns the number of (voxel group, laser)
     pairs the window kernel summed without its window (0 for the gather kernel).
     """
     if layout not in LAYOUTS:

@@ -6,7 +6,7 @@ consecutive ones, the interpolated samples of a range of pixels ``j0 ≤ j < j1`
     out[l] += Σ_j w_jl · (I[k] + f · (I[k + 1] − I[k])),   x = a_l + b_jl,  k = ⌊x⌋,  f = x − k
 
 where ``a_l`` and ``b_jl`` are the group's per-laser and per-pixel bin offsets *relative to a window*: the
-caller (:mod:`window_kernel`) subtracts ⌊min a⌋ and ⌊min b_j⌋, so that where the spread of the 16 paths is
+caller (:mod:`window`) subtracts ⌊min a⌋ and ⌊min b_j⌋, so that where the spread of the 16 paths is
 at most :data:`SPAN_LIMIT` bins every lane's ``k`` lies in 0 … 30 and the 32 samples of pixel j's image row
 starting at ``start_j + k_a`` hold every sample the lanes read. The lookup is then an in-register
 permutation (``vpermi2ps``: 16 lanes from a 32-entry table in two registers) instead of a memory gather.
@@ -15,7 +15,7 @@ row's [0, T + 1] and gather the two bins (``vgatherdps``), as the gather kernel 
 lies wholly in the zero padding of the row contribute exactly zero and are skipped.
 
 The weight ``w_jl = r3^α`` is read from memory, or for α = 1 (``unit_alpha``) rebuilt from the path offset
-(``r3 = b'·c·dt + e_j + R_l``, see :mod:`window_kernel`), which saves one 64-byte load per step: the loop is
+(``r3 = b'·c·dt + e_j + R_l``, see :mod:`window`), which saves one 64-byte load per step: the loop is
 bound by memory traffic more than by arithmetic. Every variant builds its weights, lookups and additions
 with the same helpers, carrying only the ``contract`` flag (fused multiply-adds, no reassociation), so every
 variant computes the same bits for the same step.
@@ -35,6 +35,8 @@ from numba import config
 from numba.core import cgutils, types
 from numba.core.extending import intrinsic
 
+from nlos_lab.reconstruct.kernels.jit_settings import IR_FLAGS
+
 LANES = 16
 WINDOW = 32
 SPAN_LIMIT = float(WINDOW - 4)   # max a' + max b'_j for the window: bin index ≤ 30, index + 1 ≤ 31
@@ -45,7 +47,7 @@ _I64 = ir.IntType(64)
 _V16F = ir.VectorType(_F32, LANES)
 _V16I = ir.VectorType(_I32, LANES)
 _V16B = ir.VectorType(ir.IntType(1), LANES)
-_FAST = ("contract",)   # fused multiply-adds only: every path computes the same bits
+_FAST = IR_FLAGS         # fused multiply-adds only: every path computes the same bits
 
 
 def avx512_available() -> bool:

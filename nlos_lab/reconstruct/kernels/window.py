@@ -1,6 +1,6 @@
-"""The window kernel: the backprojection of :mod:`kernel` with in-register lookups (AVX-512 CPUs).
+"""The window kernel: the backprojection of :mod:`gather` with in-register lookups (AVX-512 CPUs).
 
-Same sum as the gather kernel (see :mod:`kernel` for the path terms ``A_i``, ``B_j`` and the weights),
+Same sum as the gather kernel (see :mod:`gather` for the path terms ``A_i``, ``B_j`` and the weights),
 organised so that its inner loop reads no scattered memory:
 
 * **Groups of 16 voxels** (4 × 4 in (u, v) at one w) are the vector lanes. For one laser position and one
@@ -19,7 +19,7 @@ organised so that its inner loop reads no scattered memory:
   and 34 or more behind, so that any window that can touch measured bins lies inside the row and no lane
   needs clamping; a pixel whose window lies wholly in the padding is skipped (its terms are zero).
   :class:`PreparedScan` and :class:`Backprojector` build their images in this layout when this kernel is the
-  selected one (:func:`kernel.kernel_layout`); other layouts are converted by :func:`kernel_front.run_kernel`.
+  selected one (:func:`selection.kernel_layout`); other layouts are converted by :func:`selection.run_kernel`.
 * **Loop order for cache reuse**: per tile (default 16 × 16 voxels = 16 groups), pixels in chunks of
   :data:`CHUNK_PIXELS`, then lasers, then groups: the chunk's per-pixel terms of all groups (b', weights)
   stay in cache across the lasers, and a laser's image rows are shared by the tile's neighbouring groups.
@@ -40,14 +40,9 @@ import numba
 import numpy as np
 
 from nlos_lab import jit_cache
-from nlos_lab.reconstruct.kernels.gather import (
-    FASTMATH,
-    PAD_BACK,
-    PAD_FRONT,
-    copy_padded_rows,
-    time_major_stride,
-    voxel_centre,
-)
+from nlos_lab.reconstruct.kernels.gather import voxel_centre
+from nlos_lab.reconstruct.kernels.jit_settings import FASTMATH
+from nlos_lab.reconstruct.kernels.layouts import PAD_BACK, PAD_FRONT, copy_padded_rows, time_major_stride
 from nlos_lab.reconstruct.kernels.simd import (
     LANES,
     MULTI,
@@ -86,7 +81,7 @@ def window_images(images: np.ndarray) -> np.ndarray:
 
 
 def windows_from_time_major(time_major: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
-    """The :func:`window_images` layout from :func:`kernel.time_major_images`' (same values and zeros)."""
+    """The :func:`window_images` layout from :func:`layouts.time_major_images`' (same values and zeros)."""
     row = window_row(n_bins)
     out = np.zeros((time_major.shape[0], n_pixels * row), dtype=np.float32)
     copy_padded_rows(np.ascontiguousarray(time_major, dtype=np.float32), int(n_pixels), int(n_bins),
@@ -95,7 +90,7 @@ def windows_from_time_major(time_major: np.ndarray, n_pixels: int, n_bins: int) 
 
 
 def time_major_from_windows(windows: np.ndarray, n_pixels: int, n_bins: int) -> np.ndarray:
-    """The :func:`kernel.time_major_images` layout from :func:`window_images`' (for the gather kernel)."""
+    """The :func:`layouts.time_major_images` layout from :func:`window_images`' (for the gather kernel)."""
     stride = time_major_stride(n_pixels)
     out = np.zeros((windows.shape[0], (n_bins + PAD_FRONT + PAD_BACK) * stride), dtype=np.float32)
     copy_padded_rows(np.ascontiguousarray(windows, dtype=np.float32), int(n_pixels), int(n_bins), 1,
@@ -111,7 +106,7 @@ def fill_group(g, tile, ga, gb, nu_t, nv_t, shape, origin, axes, voxel_size, las
     ``nu_t`` × ``nv_t``) in lane layout, rebased (see the module docstring), with
     the spread of the lanes' offsets per laser (``span_a``) and per pixel (``span_b``).
 
-    The same formulas, in the same order, as :func:`kernel.tile_terms` (A, B and the weights of a voxel are
+    The same formulas, in the same order, as :func:`gather.tile_terms` (A, B and the weights of a voxel are
     the gather kernel's), computed with the 16 lanes innermost so that they vectorise. Padding lanes repeat
     a real voxel of the group with zero weights; ``lane_q`` is −1 for them.
     """
@@ -218,7 +213,7 @@ def _make_backproject(load_only: bool):
                             images, row, n_bins, inv_c_dt, alpha, tiles, tile_u, tile_v, chunk_pixels):
         """Add the given lasers' contributions to the voxels of ``tiles`` in ``heat`` (float64, flat, C order).
 
-        Arguments as :func:`kernel.backproject_tiles`, except ``images``: (N, P·row) float32 of
+        Arguments as :func:`gather.backproject_tiles`, except ``images``: (N, P·row) float32 of
         :func:`window_images`, ``row`` = :func:`window_row`; ``chunk_pixels``: pixels per chunk.
         Returns the number of (group, laser, pixel) steps whose paths spread wider than the window (gathered).
         """
