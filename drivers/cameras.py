@@ -6,6 +6,7 @@ from __future__ import annotations
 from drivers.remoteex import RemoteExCamera, is_remoteex_address
 from drivers.sc1 import SC1Camera
 from nlos_lab.acquisition.devices import StreakCamera
+from nlos_lab.acquisition.limits import REMOTEEX_LIMITS, SC1_LIMITS, DeviceLimits
 
 ADDRESS_FORMS = "VID:PID[:SERIAL] (SC-1 on USB) or remoteex://HOST[:PORT] (HPD-TA RemoteEx)"
 
@@ -16,3 +17,9 @@ def camera_from_address(address: str, *, backend=None, **kwargs) -> StreakCamera
     if is_remoteex_address(address):
         return RemoteExCamera.from_address(address, **kwargs)
     return SC1Camera.from_address(address, backend=backend, **kwargs)
+
+
+def camera_limits_for_address(address: str) -> DeviceLimits:
+    """The limits table of the camera ``address`` names, known before it is opened (a protocol is checked
+    against it before anything moves; the camera checks again, against what the unit reports, when set)."""
+    return REMOTEEX_LIMITS if is_remoteex_address(address) else SC1_LIMITS

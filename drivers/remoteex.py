@@ -50,7 +50,7 @@ from nlos_lab.acquisition.devices import (
     StreakCamera,
     TriggerMode,
 )
-from nlos_lab.acquisition.limits import REMOTEEX_LIMITS, check_float
+from nlos_lab.acquisition.limits import REMOTEEX_LIMITS, REMOTEEX_MODEL_MARK, check_float
 from nlos_lab.errors import (
     AcquisitionAbortedError,
     CameraBusyError,
@@ -437,7 +437,7 @@ class RemoteExCamera(StreakCamera):
         self._read_limits()
         self._command("AcqAcqMonitor", "EndAcq")
         self._t0 = time.monotonic()
-        return Identity(model=f"Hamamatsu {model} (HPD-TA RemoteEx)", serial=serial or f"{self.host}:{self.port}",
+        return Identity(model=f"Hamamatsu {model} {REMOTEEX_MODEL_MARK}", serial=serial or f"{self.host}:{self.port}",
                         firmware=f"HPD-TA {version}")
 
     def _optional_get(self, family: str, *args) -> str:

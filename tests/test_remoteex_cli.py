@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from nlos_lab.acquisition.sequencer import read_resume_info
 from nlos_lab.io.scanfile import read_scan
 
 PROTOCOL = """
@@ -68,6 +69,23 @@ def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):
     assert scan.acquired.all() and scan.images.max() > 100
     assert scan.time_axis_s is not None
     assert np.max(np.abs(scan.time_axis_s - scan.setup.window.bin_centres_s())) > 10e-12   # the camera's own axis
+
+    # 200 ps is a sweep the Hamamatsu unit offers and the SC-1 does not: the protocol is checked against the
+    # camera the scan runs on, and the file it writes can still be resumed (its stored protocol is checked
+    # against the camera that recorded it)
+    (tmp_path / "fast.toml").write_text(PROTOCOL.replace("[simulation]", "[camera]\ntime_range_s = 0.2e-9\n"
+                                                                          "[simulation]"))
+    fast = tmp_path / "fast.h5"
+    res = _cli("scan", "--protocol", tmp_path / "fast.toml", "--galvo", pty, "--camera", remoteex, "--bench", bench,
+               "--out", fast)
+    assert res.returncode == 0, res.stderr
+    sweep_s = read_scan(fast).time_axis_s
+    assert 0.1e-9 < sweep_s[-1] - sweep_s[0] < 0.25e-9          # the camera swept 200 ps, not its 1 ns default
+    info = read_resume_info(fast)
+    assert info.acquired == info.positions and info.protocol.camera.time_range_s == pytest.approx(0.2e-9)
+    res = _cli("scan", "--protocol", tmp_path / "fast.toml", "--sim", "--out", tmp_path / "sc1.h5")
+    assert res.returncode != 0 and not (tmp_path / "sc1.h5").exists()
+    assert "time_range_s = 2e-10" in res.stderr and "5e-10, 1e-09" in res.stderr, res.stderr  # the SC-1 list
 
 
 def test_a_bad_remoteex_address_is_one_line(tmp_path):

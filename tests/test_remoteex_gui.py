@@ -33,9 +33,16 @@ def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):
         assert (info.n_pixels, info.n_bins) == (32, 64)
         assert "AcqAcqMonitor(EndAcq)" in sim.requests
         qtbot.waitUntil(lambda: not window.session.device_busy, timeout=20000)
+        # a protocol is checked against the connected camera: 200 ps is on this unit's list, not the SC-1's
+        fast = tmp_path / "fast.toml"
+        fast.write_text('name = "fast"\n[scan]\npositions = 4\n[camera]\ntime_range_s = 0.2e-9\n')
+        assert window.load_protocol(str(fast)), window.banner.plain_text()
+        assert window.protocol.camera.time_range_s == 0.2e-9
         with qtbot.waitSignal(window.session.disconnected, timeout=20000):
             assert window.session.disconnect_bench()
         assert sim.parameters()["mcp_gain"] == 0.0           # closing leaves the tube's gain at 0
+        assert not window.load_protocol(str(fast))           # no camera connected: the SC-1's list applies
+        assert "time_range_s" in window.banner.plain_text()
     finally:
         sim.stop()
         stop_galvo()

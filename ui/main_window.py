@@ -283,13 +283,18 @@ class MainWindow(QtWidgets.QMainWindow):
         self._update_controls()
 
     # protocol ---------------------------------------------------------------------------------------
+    def _camera_limits(self):
+        """The connected camera's limits table, which a protocol is checked against; the default (SC-1) table
+        while no camera is connected."""
+        return self.session.bench.camera.limits if self.session.is_connected else None
+
     @QtCore.Slot(str)
     def load_protocol(self, path_or_name: str) -> bool:
         """Load and validate a protocol (a path or a shipped name); errors go to the banner."""
         try:
             if not path_or_name:
                 raise NlosLabError("no protocol file given: pick a shipped protocol or open a .toml file")
-            protocol = load_protocol(path_or_name)
+            protocol = load_protocol(path_or_name, camera_limits=self._camera_limits())
         except Exception as err:  # noqa: BLE001 - shown in the window
             self.protocol = None
             self.protocol_panel.show_protocol(None)

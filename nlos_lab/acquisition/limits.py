@@ -126,8 +126,12 @@ SC1_LIMITS = DeviceLimits("SC-1 streak camera", (
 
 REMOTEEX_TIME_RANGES_S = (0.2e-9, 0.5e-9, 1e-9, 2e-9, 5e-9, 10e-9, 20e-9)
 
+REMOTEEX_MODEL_MARK = "(HPD-TA RemoteEx)"
+"""How a camera run through RemoteEx names itself: its identity's model ends with this (``Hamamatsu C5680
+(HPD-TA RemoteEx)``), and so does the ``camera_model`` a scan file records."""
+
 REMOTEEX_LIMITS = SC1_LIMITS.narrowed(
-    "Hamamatsu streak camera (HPD-TA RemoteEx)",
+    f"Hamamatsu streak camera {REMOTEEX_MODEL_MARK}",
     time_range_s={"choices": REMOTEEX_TIME_RANGES_S,
                   "source": "a typical HPD-TA streak unit's list (check); at open the driver replaces it with the "
                             "list the unit reports (DevParamInfoEx(TD,Time Range))"},
@@ -142,6 +146,15 @@ REMOTEEX_LIMITS = SC1_LIMITS.narrowed(
 
 DEFAULT_CAMERA_LIMITS = SC1_LIMITS
 """The limits used where the camera is not known (protocol files checked before a bench opens)."""
+
+
+def camera_limits_for_model(model: str | None) -> DeviceLimits:
+    """The table of the camera that named itself ``model`` (its identity, as a scan file records it in
+    ``camera_model``): a RemoteEx unit's, or the default table for the SC-1, an unknown or an unrecorded model.
+    A RemoteEx unit narrows its table to what it reports when it opens, and checks the settings again then."""
+    if model and model.endswith(REMOTEEX_MODEL_MARK):
+        return REMOTEEX_LIMITS
+    return DEFAULT_CAMERA_LIMITS
 
 
 # ------------------------------------------------------------------------------------------ checks

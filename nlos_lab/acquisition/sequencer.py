@@ -43,6 +43,7 @@ from nlos_lab.acquisition.events import (  # noqa: F401 - ScanEvent and the enum
     ScanState,
     now_iso,
 )
+from nlos_lab.acquisition.limits import camera_limits_for_model
 from nlos_lab.acquisition.protocols import Protocol, parse_protocol
 from nlos_lab.errors import (
     DeviceError,
@@ -186,6 +187,7 @@ def read_resume_info(path) -> ResumeInfo:
     path = Path(path)
     with open_scan_file(path) as h5:
         text = _text_attr(h5.attrs.get("protocol", ""))
+        camera_model = _text_attr(h5.attrs.get("camera_model", ""))
         if text.startswith(SIMULATE_PROTOCOL_MARK):
             raise SequencerError(f"{path} was written by `nlos-lab simulate`, not by a scan, and cannot be resumed "
                                  "(simulate renders every position at once; run it again for another scan)")
@@ -214,7 +216,9 @@ def read_resume_info(path) -> ResumeInfo:
                     raise SequencerError(f"{path} has a malformed {key} attribute ({err}); it cannot be resumed "
                                          "on the rig it was started on") from err
         gt_scene = _text_attr(h5["ground_truth"].attrs.get("scene", "")) if "ground_truth" in h5 else None
-    protocol = parse_protocol(text, origin=f"{path} (stored protocol)")
+    # checked against the table of the camera that recorded the file, which accepted these settings
+    protocol = parse_protocol(text, origin=f"{path} (stored protocol)",
+                              camera_limits=camera_limits_for_model(camera_model))
     if protocol.n_positions != len(acquired):
         raise SequencerError(f"{path} holds {len(acquired)} positions but its stored protocol names "
                              f"{protocol.n_positions}; it cannot be resumed")

@@ -74,7 +74,7 @@ def run(args) -> int:
             raise NlosLabError(f"--out does not go with --resume: the scan is finished in place, in {args.resume}")
         out = info.path
         if args.protocol:
-            check_same_protocol(load_protocol(args.protocol), info)
+            check_same_protocol(load_protocol(args.protocol, camera_limits=_camera_limits(args)), info)
         if args.sim and not info.simulated:
             raise NlosLabError(f"{out} was recorded on a real bench; finishing it on the simulated rig (--sim) would "
                                "mix simulated and measured positions in one file")
@@ -89,7 +89,7 @@ def run(args) -> int:
         print(f"resuming {out}: {info.acquired}/{info.positions} positions acquired; {info.describe()}",
               file=sys.stderr)
     else:
-        protocol = load_protocol(args.protocol)
+        protocol = load_protocol(args.protocol, camera_limits=_camera_limits(args))
         out = args.out or Path(protocol.output)
         if out.exists():
             raise NlosLabError(f"{out} already exists; refusing to overwrite a scan (use --resume {out} to finish it)")
@@ -97,6 +97,16 @@ def run(args) -> int:
             raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
         seed = 0 if args.seed is None else args.seed
     return _scan(args, protocol, out, seed, info)
+
+
+def _camera_limits(args):
+    """The limits table of the camera this scan runs on (the simulated rig's is the SC-1's, the default), so a
+    protocol is checked against that camera before anything moves."""
+    if args.sim or not args.camera:
+        return None
+    from drivers.cameras import camera_limits_for_address
+
+    return camera_limits_for_address(args.camera)
 
 
 def _scan(args, protocol, out: Path, seed: int, info) -> int:

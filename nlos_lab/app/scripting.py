@@ -80,7 +80,7 @@ def run_protocol(protocol: Protocol | str | Path, bench: Bench, out, *, on_event
     """Run (or, with ``resume``, finish) a protocol into the scan file ``out`` and read it back. A resume
     refuses a bench other than the one the file was started on (see :func:`open_sim_bench_to_resume`)."""
     proto = None if resume and protocol is None else (
-        protocol if isinstance(protocol, Protocol) else load_protocol(protocol))
+        protocol if isinstance(protocol, Protocol) else load_protocol(protocol, camera_limits=bench.camera.limits))
     runner = ScanRunner(proto, bench, out, resume=resume, on_event=on_event)
     outcome = runner.run()
     return ScanResult(outcome, read_scan(out), runner.events)
