@@ -252,9 +252,10 @@ def paired_main(args) -> int:
         "",
         "A confocal capture of 64 × 64 spots over 0.8 m with 2048 bins of 4 ps (random transients, bin 0 at zero "
         "round trip, as y-tal stores confocal captures), α = 1; medians of the runs after a warm-up run, the "
-        "kernels taking turns. *gather*: `paired.backproject_paired_tiles` (16 × 16 voxel tiles, two 32-bit-index "
-        "gathers per voxel and measurement); *window*: `paired_window.backproject_paired_windows` (4 × 4 voxel "
-        "groups as the vector lanes, a 32-bin window of the transient from a bound on the group's spread, two "
+        "kernels taking turns. *gather*: `kernels.paired.backproject_paired_tiles` (16 × 16 voxel tiles, two "
+        "32-bit-index gathers per voxel and measurement); *window*: "
+        "`kernels.paired_window.backproject_paired_windows` (4 × 4 voxel groups as the vector lanes, a 32-bin "
+        "window of the transient from a bound on the group's spread, two "
         "in-register permutations), chosen automatically where AVX-512 exists and the group's paths fit the "
         "window (else the gather kernel runs: *ran*).",
         "",
@@ -341,8 +342,8 @@ def main(argv=None) -> int:
         "Random images, random sub-bin jitter, α = 1, the bench geometry of `default_setup`; times are medians "
         f"of {args.repeats} runs after a warm-up run, the kernels taking turns (the 162³ rows: {reps} "
         "run(s)). *pixel-major*: the kernel before the tiled and window kernels (pixel-major images, 8 × 8 tiles); "
-        "*gather*: `kernel.backproject_tiles`, the kernel of CPUs without AVX-512; *gather-only*: its loops and "
-        "loads without its arithmetic; *window*: `window_kernel`, what runs on this machine (16-voxel groups, "
+        "*gather*: `kernels.gather.backproject_tiles`, the kernel of CPUs without AVX-512; *gather-only*: its loops "
+        "and loads without its arithmetic; *window*: `kernels.window`, what runs on this machine (16-voxel groups, "
         "a 32-bin window per pixel row looked up in registers); *window load-only*: its loops and loads with "
         "bitwise ORs instead of the lookups and arithmetic (see the script's docstring). *of ceiling*: "
         "throughput ÷ that of the kernel's own load-only variant in the same run. *paths in window*: share of "

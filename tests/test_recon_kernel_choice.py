@@ -1,4 +1,4 @@
-"""Which backprojection kernel runs (kernel.selected_kernel), on a CPU with or without AVX-512F.
+"""Which backprojection kernel runs (kernels.selection.selected_kernel), on a CPU with or without AVX-512F.
 
 Runs on every CPU: the CPU's answer is replaced by each case's, so the refusal and the fallback are
 checked also where the window kernel exists.

@@ -84,7 +84,7 @@ def test_far_object_and_far_bench_keep_path_precision():
 
     The kernel must agree with the float64 reference, and the heatmap along the column through the point
     must peak at the point's depth. In bins, D/(c·dt) ≈ 350 000 here: float32 holds that to ≈ 0.03 bin
-    only, so the kernel must form the fractional bin from offsets taken in float64 (see kernel.py).
+    only, so the kernel must form the fractional bin from offsets taken in float64 (see kernels/gather.py).
     """
     spots = laser_spot_pattern(4)
     setup = Setup(laser_origin=[0.08, 0.0, 100.0], camera_origin=[-0.08, 0.0, 100.0],
