@@ -39,12 +39,24 @@ class MissingItemError(ScanFileError):
     """A dataset, group or attribute required by the file contract is missing."""
 
 
+class YtalFormatError(FormatError):
+    """A y-tal capture that cannot be imported (unknown H_format, inconsistent axes, missing geometry)."""
+
+
+class ImgFileError(ScanFileError):
+    """An ITEX .img file (or a set manifest) is damaged, truncated or not what the import needs."""
+
+
 class MalformedItemError(ScanFileError):
     """An item of the file has the wrong shape, dtype, units or non-finite values."""
 
 
 class ReconstructionError(NlosLabError):
     """A reconstruction cannot be run with the given data or parameters."""
+
+
+class NonFiniteDataError(ReconstructionError, ValueError):
+    """An image or calibration value holds NaN or Inf."""
 
 
 class MemoryBudgetError(ReconstructionError):

@@ -20,8 +20,9 @@ from drivers.gd2 import GD2Galvo
 from drivers.remoteex import RemoteExCamera
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanRunner
+from nlos_lab.errors import ImgFileError
 from nlos_lab.io.benchfile import write_bench_description
-from nlos_lab.io.hpdta_img import ImgFile, ImgFileError, import_img_set, read_img, write_img
+from nlos_lab.io.hpdta_img import ImgFile, import_img_set, read_img, write_img
 from nlos_lab.io.scanfile import read_scan
 from sim_devices.gd2 import SimGD2
 from sim_devices.remoteex import SimRemoteEx

@@ -313,3 +313,25 @@ def test_an_import_circle_is_reported(tmp_path):
     _append(root2 / "nlos_lab" / "geometry.py", "\n\ndef _planted():\n    from nlos_lab import scanfile\n\n"
                                                 "    return scanfile\n")
     assert circles(import_graph(root2)) == []
+
+
+def error_classes_outside_errors(root: Path) -> list[str]:
+    """Public exception classes the core defines anywhere but ``nlos_lab/errors.py`` (the one home of the
+    core's error tree, so a script finds every kind of failure in one place); private control-flow
+    exceptions (``_Reject``) are the module's own business."""
+    out = []
+    for name, path in modules(root).items():
+        if not _within(name, "nlos_lab") or name == "nlos_lab.errors":
+            continue
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_") and any(
+                    ast.unparse(b).split(".")[-1].endswith(("Error", "Exception")) for b in node.bases):
+                out.append(f"{path.relative_to(root)}:{node.lineno}: {node.name}")
+    return out
+
+
+def test_every_public_error_class_of_the_core_lives_in_nlos_lab_errors(tmp_path):
+    assert error_classes_outside_errors(ROOT) == []
+    root = _copy_tree(tmp_path)
+    _append(root / "nlos_lab" / "io" / "scanfile.py", "\n\nclass PlantedError(ValueError):\n    pass\n")
+    assert [line.split(":")[0] for line in error_classes_outside_errors(root)] == ["nlos_lab/io/scanfile.py"]

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nlos_lab.errors import InvalidParameterError
+from nlos_lab.errors import InvalidParameterError, NonFiniteDataError
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
 from nlos_lab.reconstruct.backprojection import backproject_scan
 from nlos_lab.reconstruct.grid import VoxelGrid
@@ -13,7 +13,6 @@ from nlos_lab.reconstruct.kernels.layouts import pad_images
 from nlos_lab.reconstruct.kernels.paired import run_paired_kernel, selected_paired_kernel
 from nlos_lab.reconstruct.kernels.paired_window import MARGIN_BINS, group_half_span, window_fits
 from nlos_lab.reconstruct.kernels.simd import avx512_available
-from nlos_lab.reconstruct.measurements import NonFiniteDataError
 from nlos_lab.reconstruct.paired import PairedBackprojector
 from nlos_lab.reconstruct.testing.reference import reference_backprojection
 from nlos_lab.reconstruct.testing.synthetic import point_images

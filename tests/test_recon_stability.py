@@ -7,13 +7,12 @@ specific error.
 import numpy as np
 import pytest
 
-from nlos_lab.errors import InvalidParameterError, ReconstructionError
+from nlos_lab.errors import InvalidParameterError, NonFiniteDataError, ReconstructionError
 from nlos_lab.geometry import Setup, TimeWindow, camera_line, default_setup, fit_time_window, laser_spot_pattern
 from nlos_lab.reconstruct import ReconParams, reconstruct
 from nlos_lab.reconstruct.backprojection import Backprojector
 from nlos_lab.reconstruct.filters import confidence, second_derivative_w
 from nlos_lab.reconstruct.grid import VoxelGrid
-from nlos_lab.reconstruct.measurements import NonFiniteDataError
 from nlos_lab.reconstruct.surfaces import extract_surface
 from nlos_lab.reconstruct.testing.reference import reference_backprojection
 from nlos_lab.reconstruct.testing.synthetic import point_scan

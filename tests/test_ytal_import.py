@@ -10,10 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error
+from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error, YtalFormatError
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.io.capture import load_capture
-from nlos_lab.io.ytal import YtalFormatError, capture_format, read_ytal
+from nlos_lab.io.ytal import capture_format, read_ytal
 
 H_ENUM = {"UNKNOWN": 0, "T_Sx_Sy": 1, "T_Lx_Ly_Sx_Sy": 2, "T_Si": 3, "T_Li_Si": 4}
 GRID_ENUM = {"UNKNOWN": 0, "N_3": 1, "X_Y_3": 2}

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nlos_lab.errors import ScanFileError
+from nlos_lab.errors import ImgFileError
 
 HEADER_SIZE = 64
 MAGIC = b"IM"
@@ -46,10 +46,6 @@ _UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "ps": 1e-12, "fs": 1e-15
 _TIME_RE = re.compile(r"^\s*([-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)\s*(s|ms|us|ns|ps|fs)\s*$")
 STREAK_SECTION = "Streak camera"
 DELAY_SECTION = "Delay box"
-
-
-class ImgFileError(ScanFileError):
-    """An ITEX .img file (or a set manifest) is damaged, truncated or not what the import needs."""
 
 
 @dataclass(frozen=True)

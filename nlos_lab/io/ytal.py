@@ -24,7 +24,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NlosLabError, ScanFileError
+from nlos_lab.errors import (
+    FormatError,
+    MalformedItemError,
+    MissingItemError,
+    NlosLabError,
+    ScanFileError,
+    YtalFormatError,
+)
 from nlos_lab.geometry import C_M_PER_S, DEFAULT_FWHM_S, Setup, TimeWindow
 from nlos_lab.io import h5items as H
 from nlos_lab.io import reader_limits as L
@@ -42,10 +49,6 @@ VIRTUAL_ORIGIN_DISTANCE_M = 1.0
 TIME_BIN_M = (L.TIME_BIN_S[0] * C_M_PER_S, L.TIME_BIN_S[1] * C_M_PER_S)
 """delta_t (metres of path) a reader accepts: the scan file's time-bin range times c."""
 TIME_START_LIMIT_M = L.TIME_START_LIMIT_S * C_M_PER_S
-
-
-class YtalFormatError(FormatError):
-    """A y-tal capture that cannot be imported (unknown H_format, inconsistent axes, missing geometry)."""
 
 
 # --- detection -----------------------------------------------------------------------------------------------

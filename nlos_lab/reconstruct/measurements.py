@@ -18,12 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nlos_lab.errors import InvalidParameterError, ReconstructionError
+from nlos_lab.errors import InvalidParameterError, NonFiniteDataError, ReconstructionError
 from nlos_lab.geometry import Setup
-
-
-class NonFiniteDataError(ReconstructionError, ValueError):
-    """An image or calibration value holds NaN or Inf."""
 
 
 def check_factor(name: str, value) -> int:
