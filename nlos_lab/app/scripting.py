@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from nlos_lab.acquisition.events import (  # noqa: F401 - a script filters events with these
+from nlos_lab.acquisition.events import (  # noqa: F401 - re-exported: a script filters events with these
     DeviceRole,
     EventKind,
     PauseCause,
