@@ -78,6 +78,17 @@ def test_kinds_and_states_equal_the_strings_the_scan_file_and_the_command_line_u
         ScanEvent("moved", 2, "text")
 
 
+def test_a_printed_event_is_one_readable_log_line():
+    """``on_event=print`` (the scripting example) shows words, not enum reprs: the kind as the log writes it,
+    the position, the message and the fields that are set, with jitter in ps."""
+    line = str(ScanEvent("fault", 3, "link lost", time="T", device="galvo"))
+    assert line == "T [fault] position 3: link lost (device galvo)"
+    line = str(ScanEvent("calibration", 2, "spot measured", time="T", jitter_s=1.5e-12, power=0.98))
+    assert line == "T [calibration] position 2: spot measured (jitter 1.50 ps, power 0.980)"
+    assert str(ScanEvent("done", -1, "scan complete", time="T")) == "T [done]: scan complete"
+    assert "EventKind" not in line
+
+
 def test_a_complete_scan_records_the_enum_values_and_its_outcome_is_a_state(bench, tmp_path):
     """Every event the runner recorded is in the file with the kind's string and the message as reason, in
     order; the outcome's state is a ScanState."""

@@ -120,3 +120,15 @@ class ScanEvent:
         object.__setattr__(self, "device", _as_member(DeviceRole, self.device, "device"))
         object.__setattr__(self, "reason", _as_member(RejectReason, self.reason, "reason"))
         object.__setattr__(self, "cause", _as_member(PauseCause, self.cause, "pause cause"))
+
+    def __str__(self) -> str:
+        """One log line, as ``on_event=print`` shows it: time, kind, position, message and the set fields."""
+        where = f" position {self.position}" if self.position >= 0 else ""
+        fields = [f"{name} {value}" for name, value in (("device", self.device), ("reason", self.reason),
+                                                         ("cause", self.cause)) if value is not None]
+        if not math.isnan(self.jitter_s):
+            fields.append(f"jitter {self.jitter_s * 1e12:.2f} ps")
+        if not math.isnan(self.power):
+            fields.append(f"power {self.power:.3f}")
+        extra = f" ({', '.join(fields)})" if fields else ""
+        return f"{self.time} [{self.kind}]{where}: {self.message}{extra}"
