@@ -6,10 +6,10 @@ time axis, all from other processes."""
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from sim_devices_process import running_sim_devices
 
 from nlos_lab.acquisition.sequencer import read_resume_info
 from nlos_lab.io.scanfile import read_scan
@@ -33,24 +33,11 @@ def _cli(*args, timeout=120):
 @pytest.fixture()
 def sim_devices(tmp_path):
     bench = tmp_path / "bench.toml"
-    log = (tmp_path / "sim.log").open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", "--scene", "patch", "--pixels", "48",
-                             "--bins", "256", "--write-bench", str(bench), "--duration-s", "120",
-                             "--link-dir", str(tmp_path)], stdout=log, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 60
-        text = ""
-        while "running" not in text and time.monotonic() < deadline:
-            time.sleep(0.1)
-            text = (tmp_path / "sim.log").read_text()
-            assert proc.poll() is None, text
+    with running_sim_devices(tmp_path / "sim.log", "--scene", "patch", "--pixels", 48, "--bins", 256,
+                             "--write-bench", bench, "--duration-s", 120, "--link-dir", tmp_path) as text:
         pty = re.search(r"pty (\S+)", text).group(1)
         remoteex = re.search(r"RemoteEx, same rig\): (remoteex://\S+)", text).group(1)
         yield pty, remoteex, bench
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        log.close()
 
 
 def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):

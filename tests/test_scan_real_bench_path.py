@@ -5,9 +5,9 @@ description file, as on the lab's hardware."""
 import re
 import subprocess
 import sys
-import time
 
 import pytest
+from sim_devices_process import running_sim_devices
 
 from nlos_lab.io.scanfile import read_scan
 
@@ -25,25 +25,12 @@ scene = "patch"
 @pytest.fixture()
 def sim_devices(tmp_path):
     bench = tmp_path / "bench.toml"
-    log = (tmp_path / "sim.log").open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", "--scene", "patch",
-                             "--write-bench", str(bench), "--duration-s", "120", "--link-dir", str(tmp_path)],
-                            stdout=log, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 60
-        text = ""
-        while "running" not in text and time.monotonic() < deadline:
-            time.sleep(0.1)
-            text = (tmp_path / "sim.log").read_text()
-            assert proc.poll() is None, text
+    with running_sim_devices(tmp_path / "sim.log", "--scene", "patch", "--write-bench", bench, "--duration-s", 120,
+                             "--link-dir", tmp_path) as text:
         pty = re.search(r"pty (\S+)", text).group(1)
         bridge = re.search(r"TCP bridge (\S+)", text).group(1)
         camera = re.search(r"camera SC-1 (\S+):", text).group(1)
         yield pty, camera, bridge, bench
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        log.close()
 
 
 def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):

@@ -11,6 +11,7 @@ import time
 
 import h5py
 import pytest
+from sim_devices_process import start_sim_devices
 
 from nlos_lab.cli import main
 from nlos_lab.io.scanfile import read_scan
@@ -34,13 +35,7 @@ def _folders(tmp):
 
 
 def _start_sim_devices(tmp, log_path):
-    log = log_path.open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", "--pixels", "64"],
-                            stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "TMPDIR": str(tmp)})
-    deadline = time.monotonic() + 60
-    while "running" not in log_path.read_text():
-        assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
-        time.sleep(0.05)
+    proc, log, _text = start_sim_devices(log_path, "--pixels", 64, env={**os.environ, "TMPDIR": str(tmp)})
     return proc, log
 
 
