@@ -37,6 +37,7 @@ from nlos_lab.acquisition.sequencer import Bench, ResumeInfo, read_resume_info
 from nlos_lab.cli_checks import MAX_SEED
 from nlos_lab.errors import InvalidParameterError, ProtocolFileError, ScanFileError
 from nlos_lab.geometry import Setup
+from nlos_lab.io.benchfile import BenchDescription, load_bench_description
 from nlos_lab.noise import NoiseModel
 from nlos_lab.scan import CalibrationSpot, GroundTruth
 from nlos_lab.scenes import Scene, make_scene
@@ -54,17 +55,6 @@ class SimBench(Bench):
     sim_galvo: SimGD2 | None = None
     galvo_pty: str = ""
     galvo_tcp_port: int = 0
-
-
-@dataclass(frozen=True)
-class BenchGeometry:
-    """What a real bench's devices cannot tell: its visible geometry, time origin and calibration spot."""
-
-    geometry: Setup
-    time_origin_s: float
-    calibration_spot: CalibrationSpot
-    dark_counts_per_bin: float | None = None
-    source: str = ""          # where it came from, in words (shown by the GUI)
 
 
 def open_bench(*, sim: bool = False, scene: Scene | str = "patch", seed: int = 0, transport: str = "pty",
@@ -125,7 +115,7 @@ def camera_bridge(camera_sim: str | None = None):
 
 def real_geometry(*, bench_file=None, geometry_scan=None, geometry: Setup | None = None,
                   time_origin_s: float | None = None, calibration_spot: CalibrationSpot | None = None,
-                  dark_counts_per_bin: float | None = None) -> BenchGeometry:
+                  dark_counts_per_bin: float | None = None) -> BenchDescription:
     """A real bench's geometry from exactly one source; none, or more than one, is refused."""
     given = [n for n, v in (("bench_file", bench_file), ("geometry_scan", geometry_scan)) if v]
     values = {"geometry": geometry, "time_origin_s": time_origin_s, "calibration_spot": calibration_spot}
@@ -140,20 +130,16 @@ def real_geometry(*, bench_file=None, geometry_scan=None, geometry: Setup | None
     if len(given) > 1:
         raise InvalidParameterError(f"give one source of the bench geometry, not {' and '.join(given)}")
     if bench_file:
-        from nlos_lab.io.benchfile import load_bench_description
-
-        desc = load_bench_description(bench_file)
-        return BenchGeometry(desc.geometry, desc.time_origin_s, desc.calibration_spot, desc.dark_counts_per_bin,
-                             source=f"bench description {bench_file}")
+        return load_bench_description(bench_file)
     if geometry_scan:
         return geometry_from_scan(geometry_scan)
     lacking = [n for n, v in values.items() if v is None]
     if lacking:
         raise InvalidParameterError(f"a real bench's geometry also needs {', '.join(lacking)}")
-    return BenchGeometry(geometry, float(time_origin_s), calibration_spot, dark_counts_per_bin, source="given")
+    return BenchDescription(geometry, float(time_origin_s), calibration_spot, dark_counts_per_bin, source="given")
 
 
-def geometry_from_scan(path) -> BenchGeometry:
+def geometry_from_scan(path) -> BenchDescription:
     """Geometry, calibration spot and time origin of the bench that recorded the scan file ``path``."""
     from nlos_lab.acquisition.protocols import parse_protocol
     from nlos_lab.io.scanfile import read_scan
@@ -166,7 +152,7 @@ def geometry_from_scan(path) -> BenchGeometry:
         delay = parse_protocol(scan.protocol, origin=f"{path} (stored protocol)").camera.trigger_delay_s
     except ProtocolFileError:
         pass
-    return BenchGeometry(scan.setup, scan.setup.time_start_s - delay, scan.calibration_spot,
+    return BenchDescription(scan.setup, scan.setup.time_start_s - delay, scan.calibration_spot,
                          source=f"bench geometry from {path}")
 
 

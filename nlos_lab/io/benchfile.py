@@ -30,10 +30,13 @@ _SPOT_KEYS = {"pixel", "half_width_px", "time_s", "counts", "wall_point_m"}
 
 @dataclass(frozen=True)
 class BenchDescription:
+    """What a real bench's devices cannot tell: its visible geometry, time origin and calibration spot."""
+
     geometry: Setup
     time_origin_s: float
     calibration_spot: CalibrationSpot
     dark_counts_per_bin: float | None = None
+    source: str = ""          # where it came from, in words (shown by the GUI)
 
 
 def _fmt(v) -> str:
@@ -142,4 +145,5 @@ def load_bench_description(path) -> BenchDescription:
                      pixels[:1], _vec(data, "wall_normal", (3,), path), TimeWindow(float(t0), 1e-12, 1),
                      fwhm_s=fwhm)
     cal = CalibrationSpot(pixel, half, time_s, counts, tuple(float(x) for x in point))
-    return BenchDescription(geometry, float(t0), cal, None if dark < 0 else float(dark))
+    return BenchDescription(geometry, float(t0), cal, None if dark < 0 else float(dark),
+                            source=f"bench description {path}")
