@@ -464,10 +464,7 @@ class ScanRunner:
         if not report.ok:
             raise ProtocolFileError(f"protocol {p.name!r} fails the dry run: " + "; ".join(report.problems[:3])
                                     + (f" (and {len(report.problems) - 3} more)" if len(report.problems) > 3 else ""))
-        bench.camera.configure(time_range_s=p.camera.time_range_s, mcp_gain=p.camera.mcp_gain,
-                               exposure_s=p.camera.exposure_s, frames_summed=p.camera.frames_summed,
-                               trigger_mode=p.camera.trigger, trigger_delay_s=p.camera.trigger_delay_s,
-                               shutter_open=True)
+        bench.camera.configure(**p.camera.as_changes(), shutter_open=True)
         self.setup = scan_setup(bench, p)
         self.time_axis_s = self.setup.time_start_s + np.asarray(bench.camera.time_axis_s(), dtype=np.float64)
         if not bench.galvo.is_armed:
