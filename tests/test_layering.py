@@ -116,12 +116,18 @@ def imports(root: Path) -> list[Import]:
     return found
 
 
-def _homes(homes) -> str:
-    return homes if isinstance(homes, str) else " or ".join(homes)
+def home_modules(shim: str) -> tuple[str, ...]:
+    """The module(s) a shim re-exports."""
+    homes = SHIMS[shim]
+    return (homes,) if isinstance(homes, str) else tuple(homes)
 
 
-def _is_home(target: str, homes) -> bool:
-    return any(_within(target, h) for h in _homes(homes).split(" or "))
+def _homes(shim: str) -> str:
+    return " or ".join(home_modules(shim))
+
+
+def _is_home(target: str, shim: str) -> bool:
+    return any(_within(target, h) for h in home_modules(shim))
 
 
 def _is_reexport_only(path: Path) -> bool:
@@ -147,7 +153,7 @@ def layer_violations(root: Path) -> list[str]:
     for imp in found:
         where = f"{known[imp.module].relative_to(root)}:{imp.line}: {imp.module} imports {imp.target}"
         if _within(imp.module, "nlos_lab") and not _within(imp.module, COMPOSITION_ROOT):
-            if imp.module in SHIMS and _is_home(imp.target, SHIMS[imp.module]):
+            if imp.module in SHIMS and _is_home(imp.target, imp.module):
                 continue
             bad = [f for f in CORE_FORBIDDEN if _within(imp.target, f)]
             if bad:
@@ -158,12 +164,12 @@ def layer_violations(root: Path) -> list[str]:
     for shim in sorted(SHIMS.keys() & known.keys()):
         if not _is_reexport_only(known[shim]):
             out.append(f"{known[shim].relative_to(root)}: the shim {shim} holds more than re-exports of "
-                       f"{_homes(SHIMS[shim])}")
-        others = [i for i in found if i.module == shim and not _is_home(i.target, SHIMS[shim])
+                       f"{_homes(shim)}")
+        others = [i for i in found if i.module == shim and not _is_home(i.target, shim)
                   and any(_within(i.target, pkg) for pkg in PACKAGES)]
         for imp in others:
             out.append(f"{known[shim].relative_to(root)}:{imp.line}: the shim {shim} imports {imp.target}, "
-                       f"not its new home {_homes(SHIMS[shim])}")
+                       f"not its new home {_homes(shim)}")
     return list(dict.fromkeys(out))      # one line per import statement, however many names it takes
 
 

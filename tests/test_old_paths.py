@@ -10,9 +10,9 @@ import importlib
 import inspect
 
 import pytest
-from test_layering import SHIMS, _homes
+from test_layering import SHIMS, home_modules
 
-MOVED = {old: _homes(new).split(" or ") for old, new in SHIMS.items() if not _homes(new).startswith("nlos_lab.app")}
+MOVED = {old: home_modules(old) for old in SHIMS if not home_modules(old)[0].startswith("nlos_lab.app")}
 
 
 @pytest.mark.parametrize("old", sorted(MOVED))
