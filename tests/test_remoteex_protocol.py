@@ -129,6 +129,18 @@ def ex(command: bytes, *replies):
     return [("expect", command)] + [("send", r) for r in replies]
 
 
+READ_SETTINGS = (
+    ex(b"DevParamGet(TD,Time Range)\r", b"0,DevParamGet,1 ns\r")
+    + ex(b"DevParamGet(TD,Mode)\r", b"0,DevParamGet,Operate\r")
+    + ex(b"DevParamGet(Del,Trig. Mode)\r", b"0,DevParamGet,External\r")
+    + ex(b"DevParamGet(TD,Shutter)\r", b"0,DevParamGet,Closed\r")
+    + ex(b"DevParamGet(TD,MCP Gain)\r", b"0,DevParamGet,0\r")
+    + ex(b"CamParamGet(Acquire,Exposure)\r", b"0,CamParamGet,10 ms\r")
+    + ex(b"CamParamGet(Acquire,NrExposures)\r", b"0,CamParamGet,1\r")
+    + ex(b"DevParamGet(Del,Delay A)\r", b"0,DevParamGet,0 ns\r")
+)
+"""The driver reading the unit's settings back (at open, and after a refused change)."""
+
 OPEN = (
     ex(b"AppInfo(Version)\r", b"0,AppInfo,9.5.0 pf3\r")
     + ex(b"DevParamGet(TD,Device)\r", b"0,DevParamGet,C5680\r")
@@ -142,14 +154,7 @@ OPEN = (
     + ex(b"CamParamGet(Setup,Binning)\r", b"0,CamParamGet,2 x 2\r")
     + ex(b"CamParamGet(Setup,HWidth)\r", b"0,camparamget,16\r")      # names match case-insensitively
     + ex(b"CamParamGet(Setup,VWidth)\r", b"0,CamParamGet,12\r")
-    + ex(b"DevParamGet(TD,Time Range)\r", b"0,DevParamGet,1 ns\r")
-    + ex(b"DevParamGet(TD,Mode)\r", b"0,DevParamGet,Operate\r")
-    + ex(b"DevParamGet(Del,Trig. Mode)\r", b"0,DevParamGet,External\r")
-    + ex(b"DevParamGet(TD,Shutter)\r", b"0,DevParamGet,Closed\r")
-    + ex(b"DevParamGet(TD,MCP Gain)\r", b"0,DevParamGet,0\r")
-    + ex(b"CamParamGet(Acquire,Exposure)\r", b"0,CamParamGet,10 ms\r")
-    + ex(b"CamParamGet(Acquire,NrExposures)\r", b"0,CamParamGet,1\r")
-    + ex(b"DevParamGet(Del,Delay A)\r", b"0,DevParamGet,0 ns\r")
+    + READ_SETTINGS
 )
 CLOSE = ex(b"DevParamSet(TD,MCP Gain,0)\r", b"0,DevParamSet\r")
 
@@ -342,14 +347,7 @@ def test_error_codes_become_the_matching_errors(code, cls, match):
         with pytest.raises(cls, match=match) as info:
             cam.configure(mcp_gain=12)
         assert "DevParamSet(TD,MCP Gain,12)" in str(info.value)
-    _run(script + ex(b"DevParamGet(TD,Time Range)\r", b"0,DevParamGet,1 ns\r")
-         + ex(b"DevParamGet(TD,Mode)\r", b"0,DevParamGet,Operate\r")
-         + ex(b"DevParamGet(Del,Trig. Mode)\r", b"0,DevParamGet,External\r")
-         + ex(b"DevParamGet(TD,Shutter)\r", b"0,DevParamGet,Closed\r")
-         + ex(b"DevParamGet(TD,MCP Gain)\r", b"0,DevParamGet,0\r")
-         + ex(b"CamParamGet(Acquire,Exposure)\r", b"0,CamParamGet,10 ms\r")
-         + ex(b"CamParamGet(Acquire,NrExposures)\r", b"0,CamParamGet,1\r")
-         + ex(b"DevParamGet(Del,Delay A)\r", b"0,DevParamGet,0 ns\r"), body)
+    _run(script + READ_SETTINGS, body)
 
 
 def test_a_server_that_is_not_remoteex_is_refused():
