@@ -129,7 +129,9 @@ def _fail(message: str, code: int) -> int:
     return code
 
 
-def run(args) -> int:
+def run(args, *, scan=None) -> int:
+    """The command on parsed ``args``; ``scan``: the capture ``args.scan`` names, when the caller has read it
+    already (a sweep task reads it for its memory check), so it is not read twice."""
     from nlos_lab.reconstruct.kernels.selection import selected_kernel
     from nlos_lab.reconstruct.pipeline import reconstruct
     from nlos_lab.reconstruct.ply import write_ply
@@ -152,11 +154,12 @@ def run(args) -> int:
     problem = _output_problem(args)
     if problem:
         return _fail(problem, EXIT_BAD_INPUT)
-    try:
-        from nlos_lab.io.capture import load_capture
-        scan = load_capture(args.scan)
-    except (NlosLabError, OSError) as err:
-        return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)
+    if scan is None:
+        try:
+            from nlos_lab.io.capture import load_capture
+            scan = load_capture(args.scan)
+        except (NlosLabError, OSError) as err:
+            return _fail(f"cannot read the scan {args.scan!r}: {err}", EXIT_BAD_INPUT)
     problem = _downsample_problem(args, scan)
     if problem:
         return _fail(problem, EXIT_BAD_INPUT)

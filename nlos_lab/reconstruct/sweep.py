@@ -243,14 +243,15 @@ def _reconstruct_reason(code: int, stderr_text: str) -> str:
     return f"nlos-lab reconstruct exited with status {code}" + (f": {one_line(lines[-1])}" if lines else "")
 
 
-def _run_reconstruct(args: argparse.Namespace) -> tuple[int, str, str]:
-    """Run the reconstruct command's own ``run`` on ``args``; its stdout and stderr are captured (a batch
-    reports through its summary, not through hundreds of progress lines)."""
+def _run_reconstruct(args: argparse.Namespace, scan) -> tuple[int, str, str]:
+    """Run the reconstruct command's own ``run`` on ``args`` and the ``scan`` already read from ``args.scan``;
+    its stdout and stderr are captured (a batch reports through its summary, not through hundreds of
+    progress lines)."""
     from nlos_lab.reconstruct.cli import run
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = int(run(args) or 0)
+        code = int(run(args, scan=scan) or 0)
     return code, out.getvalue(), err.getvalue()
 
 
@@ -429,8 +430,8 @@ def _run_task(task: SweepTask, row: dict, budget_bytes, budget_source, where) ->
         except NlosLabError:
             pass                    # reconstruct reports a bad box or scan in its own words below
     truth = getattr(scan, "ground_truth", None)
-    del scan                        # reconstruct reads the scan itself; do not hold two copies
-    code, _, err_text = _run_reconstruct(args)
+    code, _, err_text = _run_reconstruct(args, scan)
+    del scan                        # the reconstruction is written; free the images before reading it back
     if code != 0:
         row.update(status="failed", reason=_reconstruct_reason(code, err_text))
         return
