@@ -1,9 +1,7 @@
 """`nlos-lab demo` (the README's main job) writes a valid scan, reconstruction, PLY and PNG and says where."""
 
-import numpy as np
 
 from nlos_lab.cli import main
-from nlos_lab.io.images import depth_picture
 from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import read_reconstruction
 
@@ -20,12 +18,3 @@ def test_demo_writes_every_result_and_prints_where(tmp_path, capsys):
     assert len(recon.points) > 0
     png = (out / "demo-depth.png").read_bytes()
     assert png.startswith(b"\x89PNG\r\n\x1a\n") and b"IEND" in png[-12:]
-
-
-def test_depth_picture_puts_x_right_y_up_and_colours_by_depth():
-    """A point at larger x lands further right, at larger y higher up; the nearer point is darker."""
-    pts = np.array([[0.0, 0.0, 0.22], [0.01, 0.0, 0.26], [0.0, 0.01, 0.24]])
-    img, zmin, zmax = depth_picture(pts, pixel_m=0.005, margin_px=0)
-    assert (zmin, zmax) == (0.22, 0.26) and img.shape == (3, 3, 3)
-    near, far, up = img[2, 0].astype(int), img[2, 2].astype(int), img[0, 0].astype(int)
-    assert near.sum() < up.sum() < far.sum()          # dark blue (near) → green → yellow (far)

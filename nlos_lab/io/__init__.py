@@ -1,4 +1,4 @@
-"""File formats: scan files, y-tal captures, bench descriptions, HPD-TA images, figures and PNG pictures.
+"""File formats: scan files, y-tal captures, bench descriptions, HPD-TA images, and figures.
 
 Each reader checks what it reads against :mod:`nlos_lab.io.reader_limits` through the typed reads of
 :mod:`nlos_lab.io.h5items`; :func:`nlos_lab.io.capture.load_capture` opens any capture, whatever its format.
