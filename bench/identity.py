@@ -66,6 +66,8 @@ def main() -> int:
 
 def _command_line(scan) -> None:
     """The files ``nlos-lab reconstruct`` writes for the streak letters: every dataset's digest."""
+    import contextlib
+    import io
     import tempfile
 
     import h5py
@@ -76,7 +78,8 @@ def _command_line(scan) -> None:
     with tempfile.TemporaryDirectory() as folder:
         scan_path, out = Path(folder) / "scan.h5", Path(folder) / "recon.h5"
         write_scan(scan_path, scan)
-        code = cli_main(["reconstruct", str(scan_path), "--out", str(out), "--preset", "fast"])
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = cli_main(["reconstruct", str(scan_path), "--out", str(out), "--preset", "fast"])
         digests = []
         with h5py.File(out, "r") as f:
             f.visititems(lambda key, item: digests.append(f"{key}={_digest(item[()])}")
