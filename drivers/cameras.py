@@ -3,8 +3,9 @@
 
 from __future__ import annotations
 
-from drivers.remoteex import RemoteExCamera, is_remoteex_address
-from drivers.sc1 import SC1Camera
+from nlos_lab.drivers.remoteex import RemoteExCamera, is_remoteex_address
+from nlos_lab.drivers.sc1 import SC1Camera
+
 from nlos_lab.acquisition.devices import StreakCamera
 from nlos_lab.acquisition.limits import REMOTEEX_LIMITS, SC1_LIMITS, DeviceLimits
 

@@ -1,7 +1,7 @@
 """Driver for the GD-2 two-axis galvo DAC over a serial line (pyserial).
 
 Layers: :class:`GD2Galvo` (the :class:`~nlos_lab.acquisition.devices.GalvoScanner` hooks) -> command/reply
-transactions with retries (this module) -> framing and checksums (:mod:`drivers.gd2_protocol`) -> the
+transactions with retries (this module) -> framing and checksums (:mod:`nlos_lab.drivers.gd2_protocol`) -> the
 transport, any pyserial port name or URL opened with :func:`serial.serial_for_url` (``/dev/ttyUSB0``,
 ``/dev/pts/N``, ``socket://127.0.0.1:PORT``, ``loop://``).
 
@@ -29,8 +29,8 @@ import threading
 import time
 
 import serial
+from nlos_lab.drivers import gd2_protocol as proto
 
-from drivers import gd2_protocol as proto
 from nlos_lab.acquisition.devices import GalvoScanner, Identity
 from nlos_lab.acquisition.limits import GD2_LIMITS
 from nlos_lab.errors import (

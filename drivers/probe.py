@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.gd2 import GD2Galvo
 
 
 def probe_galvo(port_or_url: str, *, banner_timeout_s: float | None = None) -> list[str]:

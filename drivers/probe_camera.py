@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from drivers.cameras import camera_from_address
-from drivers.remoteex import describe_readout, is_remoteex_address
+from nlos_lab.drivers.cameras import camera_from_address
+from nlos_lab.drivers.remoteex import describe_readout, is_remoteex_address
 
 
 def probe_camera(address: str, backend=None) -> list[str]:
@@ -15,7 +14,7 @@ def probe_camera(address: str, backend=None) -> list[str]:
     ``"VID:PID[:SERIAL]"`` or a Hamamatsu streak system at ``"remoteex://HOST[:PORT]"``.
 
     ``backend`` is the SC-1's pyusb backend (None: pyusb's default, i.e. libusb and real hardware; for the
-    simulated camera of ``nlos-lab sim-devices`` pass ``sim_devices.usb_bridge.backend_for("HOST:PORT")``).
+    simulated camera of ``nlos-lab sim-devices`` pass ``nlos_lab.sim_devices.usb_bridge.backend_for("HOST:PORT")``).
     Raises the driver's errors (DeviceNotFoundError when no such camera is there). Nothing is
     changed on the camera: no setting is written and no acquisition started.
     """

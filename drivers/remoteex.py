@@ -2,7 +2,7 @@
 (``shared/devices/hamamatsu-remoteex.md``).
 
 Layers: :class:`RemoteExCamera` (the :class:`~nlos_lab.acquisition.devices.StreakCamera` hooks) ->
-:mod:`drivers.remoteex_protocol`
+:mod:`nlos_lab.drivers.remoteex_protocol`
 (message and value formats) -> two TCP sockets (:class:`_Link`): the command port and the data port next
 to it. ``RemoteExCamera.from_address("remoteex://HOST[:PORT]")``; the port defaults to 1001.
 
@@ -46,8 +46,8 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from nlos_lab.drivers import remoteex_protocol as proto
 
-from drivers import remoteex_protocol as proto
 from nlos_lab.acquisition.devices import (
     CameraSettings,
     CameraStatus,

@@ -7,7 +7,7 @@ replies ``EC,Name[,value,...]`` matched to their command by name (case-insensiti
 warnings (free text) are not replies; times are written ``<integer> <unit>`` (``1 ns``, ``500 ps``), other
 numbers without trailing zeros. Every length the peer announces is checked before anything is read.
 
-Pure functions, no I/O: the driver in :mod:`drivers.remoteex` does the socket calls.
+Pure functions, no I/O: the driver in :mod:`nlos_lab.drivers.remoteex` does the socket calls.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """SC-1 streak camera driver over pyusb (``shared/devices/streak-camera-sc1.md``).
 
 Layers: :class:`SC1Camera` (the :class:`~nlos_lab.acquisition.devices.StreakCamera` hooks) ->
-:mod:`drivers.sc1_protocol`
+:mod:`nlos_lab.drivers.sc1_protocol`
 (byte layouts) -> pyusb (``usb.core.find(..., backend=...)``, ``ctrl_transfer``, ``read``). The pyusb
 backend is passed in: ``None`` picks pyusb's default (libusb on a real bench), a simulated bus from
 ``sim_devices`` exercises the same calls.
@@ -27,8 +27,8 @@ import time
 
 import usb.core
 import usb.util
+from nlos_lab.drivers import sc1_protocol as proto
 
-from drivers import sc1_protocol as proto
 from nlos_lab.acquisition.devices import (
     CameraSettings,
     CameraStatus,

@@ -4,7 +4,7 @@ Everything here follows ``shared/devices/streak-camera-sc1.md``: control is vend
 endpoint 0 (``bmRequestType`` 0xC0 for IN, 0x40 for OUT), multi-byte values little-endian; frames
 arrive on bulk endpoint 0x81 as one transfer each, a 64-byte header then the payload.
 
-Pure functions, no I/O: the driver in :mod:`drivers.sc1` does the USB calls. Parse functions raise
+Pure functions, no I/O: the driver in :mod:`nlos_lab.drivers.sc1` does the USB calls. Parse functions raise
 :class:`FrameDamagedError` / :class:`~nlos_lab.errors.DeviceProtocolError` with what did not check.
 """
 

@@ -6,7 +6,7 @@ Run it from the repository root:  .venv/bin/python protocols/example_script.py
 from pathlib import Path
 from tempfile import mkdtemp
 
-from nlos_lab.scripting import open_bench, run_protocol
+from nlos_lab.app.scripting import open_bench, run_protocol
 
 
 def log(event):

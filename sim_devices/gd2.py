@@ -1,6 +1,6 @@
 """A simulated GD-2 galvo board: the manual's wire protocol with fault injection, and its optics.
 
-:class:`SimGD2` is transport-neutral: a server (:mod:`sim_devices.serial_servers`) attaches a
+:class:`SimGD2` is transport-neutral: a server (:mod:`nlos_lab.sim_devices.serial_servers`) attaches a
 :class:`SimLink` when the host opens the port (that is the DTR reset: the board resets and sends its
 banner ``boot_s`` later), feeds it the bytes the host sends and writes out what :meth:`SimLink.take_output`
 returns. Replies are framed ``BODY*HH\\n`` with the XOR checksum; commands with a bad checksum get
@@ -26,10 +26,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from nlos_lab.sim_devices.gd2_firmware import GD2Firmware, err
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.galvo_optics import GalvoOptics, default_optics
-from sim_devices.gd2_firmware import GD2Firmware, err
 
 _log = logging.getLogger(__name__)
 
@@ -273,7 +273,7 @@ class SimGD2:
 
     def stick_servo(self, axis: str | None = "x") -> None:
         """Make a servo unable to settle: the next MOVE answers ``ERR 6 servo`` (after 50 ms if realistic)."""
-        from sim_devices.gd2_firmware import FLAG_X_SERVO, FLAG_Y_SERVO
+        from nlos_lab.sim_devices.gd2_firmware import FLAG_X_SERVO, FLAG_Y_SERVO
 
         if axis not in (None, "x", "y"):
             raise InvalidParameterError(f"axis must be 'x', 'y' or None, got {axis!r}")

@@ -2,7 +2,7 @@
 
 :class:`GD2Firmware` turns one received command body into one reply body and keeps the board's state:
 setpoint and servo position, armed flag, soft limits, status flags, interlock. Framing, checksums,
-timing and fault injection on the wire live in :mod:`sim_devices.gd2`. This is an implementation of the
+timing and fault injection on the wire live in :mod:`nlos_lab.sim_devices.gd2`. This is an implementation of the
 manual written independently of the driver (it shares no code with ``drivers/``).
 """
 

@@ -21,7 +21,7 @@ The sweep is non-linear: row u in (0, 1) is at ``range * (u + a sin(pi u))``, a 
 (:func:`scaling_table_s`), a shape of its own, not the SC-1's.
 
 Image content comes from ``image_source(ctx) -> (P, T)`` float counts, the same
-:class:`sim_devices.sc1.FrameContext` the SC-1 simulator uses, so the rig (:mod:`sim_devices.rig`)
+:class:`nlos_lab.sim_devices.sc1.FrameContext` the SC-1 simulator uses, so the rig (:mod:`nlos_lab.sim_devices.rig`)
 renders the hidden scene lit where the simulated galvo points; :meth:`SimRemoteEx.from_rig` wires it.
 The full sensor frame is rendered, then cut to the readout's subarray and binned (``Binning``,
 ``HOffs``/``HWidth``, ``VOffs``/``VWidth`` in sensor pixels), and rounded to 16-bit (``Acquire``) or
@@ -45,9 +45,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from nlos_lab.sim_devices.sc1 import FrameContext, ramp_pattern
 
 from nlos_lab.acquisition.limits import REMOTEEX_LIMITS
-from sim_devices.sc1 import FrameContext, ramp_pattern
 
 READOUT_S = 0.040
 SWEEP_NONLINEARITY = 0.025

@@ -8,7 +8,7 @@ and the camera's dark counts and shot noise from :mod:`nlos_lab.noise`.
 
 Camera model (SI units):
 - Time: row ``k`` of a frame is at ``sweep_start_s + axis_k``, where ``axis`` is the camera's calibrated
-  non-linear row-centre axis for the current time range (:func:`sim_devices.sc1.sweep_time_axis_s`) and
+  non-linear row-centre axis for the current time range (:func:`nlos_lab.sim_devices.sc1.sweep_time_axis_s`) and
   ``sweep_start_s = time_origin_s + trigger_delay_s``. ``time_origin_s`` defaults to the bench window's
   ``time_start_s``: with trigger delay 0 the sweep opens where the bench's window does. Rows are filled
   by rendering onto a linear grid of ``time_range / height`` bins and resampling at the row centres
@@ -33,6 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from nlos_lab.sim_devices.sc1 import FrameContext, SC1Firmware, sweep_time_axis_s
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
@@ -40,8 +42,6 @@ from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup, fit_t
 from nlos_lab.noise import NoiseModel, calibration_spot_image
 from nlos_lab.scenes import Scene, make_scene
 from nlos_lab.simulate import default_calibration_spot
-from sim_devices.sc1 import FrameContext, SC1Firmware, sweep_time_axis_s
-from sim_devices.usb_backend import SimUSBBackend
 
 REFERENCE_EXPOSURE_S = 10e-3
 REFERENCE_GAIN = 40

@@ -1,10 +1,10 @@
 """``nlos-lab sim-devices``: run the simulated rig as its own process until Ctrl-C.
 
-The GD-2 is served on a pseudo-terminal and on TCP (``sim_devices.serve.start_galvo_servers``), the
-SC-1 on a TCP bridge (``sim_devices.usb_bridge``); the camera renders the scene lit from the spot the
+The GD-2 is served on a pseudo-terminal and on TCP (``nlos_lab.sim_devices.serve.start_galvo_servers``), the
+SC-1 on a TCP bridge (``nlos_lab.sim_devices.usb_bridge``); the camera renders the scene lit from the spot the
 galvo points at. Other processes reach them with ``--galvo PTY_OR_URL`` and, for the camera,
 ``NLOS_SC1_SIM=127.0.0.1:PORT`` (or ``--camera-sim 127.0.0.1:PORT``) plus ``--camera 1209:5c01``.
-A simulated Hamamatsu streak system behind HPD-TA's RemoteEx server (``sim_devices.remoteex``, two TCP
+A simulated Hamamatsu streak system behind HPD-TA's RemoteEx server (``nlos_lab.sim_devices.remoteex``, two TCP
 ports) renders the same rig: reach it with ``--camera remoteex://127.0.0.1:PORT``.
 """
 
@@ -17,13 +17,14 @@ import sys
 import threading
 from dataclasses import dataclass, field
 
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.rig import Rig
+from nlos_lab.sim_devices.serve import start_galvo_servers
+from nlos_lab.sim_devices.usb_bridge import ENV_VAR, DeviceServer
+
 from nlos_lab.cli_checks import seed_arg
 from nlos_lab.errors import InvalidParameterError
-from sim_devices.gd2 import SimGD2
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.rig import Rig
-from sim_devices.serve import start_galvo_servers
-from sim_devices.usb_bridge import ENV_VAR, DeviceServer
 
 
 @dataclass

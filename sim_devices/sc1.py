@@ -5,8 +5,8 @@ where the camera cannot honour one, with the reason left for GET_STATUS), standa
 requests (so the host can read the serial number), and frame transfers on bulk endpoint 0x81 with
 USB packet semantics (512-byte packets, a transfer ends with a short or zero-length packet).
 
-It is transport-neutral: :mod:`sim_devices.usb_backend` puts it behind a pyusb backend in-process and
-:mod:`sim_devices.usb_bridge` serves it over a local TCP socket. The byte layouts are written here from
+It is transport-neutral: :mod:`nlos_lab.sim_devices.usb_backend` puts it behind a pyusb backend in-process and
+:mod:`nlos_lab.sim_devices.usb_bridge` serves it over a local TCP socket. The byte layouts are written here from
 the manual, independently of the driver's packing code, so a packing mistake on either side shows up
 in the tests instead of being mirrored.
 

@@ -15,7 +15,7 @@ connection is a port open.
 Hosts use ``socket://127.0.0.1:PORT``.
 
 Both talk to a *device* with ``attach(name) -> link`` and ``detach(link)``; a link has
-``feed(bytes)``, ``take_output() -> bytes``, ``next_due()`` and ``dropped`` (see :mod:`sim_devices.gd2`).
+``feed(bytes)``, ``take_output() -> bytes``, ``next_due()`` and ``dropped`` (see :mod:`nlos_lab.sim_devices.gd2`).
 """
 
 from __future__ import annotations

@@ -15,8 +15,8 @@ import tempfile
 import time
 from collections.abc import Callable
 
-from sim_devices.gd2 import SimGD2
-from sim_devices.serial_servers import PtyServer, TcpServer
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.serial_servers import PtyServer, TcpServer
 
 LINK_DIR_PREFIX = "nlos-gd2-"
 OWNER_FILE = "owner"

@@ -5,8 +5,8 @@
 through pyusb's own code into the methods below, which talk to the device model.
 
 A device model is anything with ``descriptors()``, ``bus_state()``, ``control(...)`` and
-``bulk_read(endpoint, length, timeout_s)`` raising the exceptions of :mod:`sim_devices.sc1`
-(:class:`~sim_devices.sc1.SC1Firmware` in-process, :class:`~sim_devices.usb_bridge.RemoteDevice`
+``bulk_read(endpoint, length, timeout_s)`` raising the exceptions of :mod:`nlos_lab.sim_devices.sc1`
+(:class:`~nlos_lab.sim_devices.sc1.SC1Firmware` in-process, :class:`~nlos_lab.sim_devices.usb_bridge.RemoteDevice`
 over TCP). Those exceptions become the ``usb.core.USBError`` that libusb 1.0 would give, with the
 same ``errno`` and libusb error code: a STALL is ``EPIPE`` (LIBUSB_ERROR_PIPE, -9), a device that left
 the bus ``ENODEV`` (LIBUSB_ERROR_NO_DEVICE, -4), a timeout ``usb.core.USBTimeoutError`` ``ETIMEDOUT``
@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 import usb.backend
 import usb.core
-
-from sim_devices.sc1 import Gone, NoData, Overflow, Stall
+from nlos_lab.sim_devices.sc1 import Gone, NoData, Overflow, Stall
 
 LIBUSB_ERROR_NO_DEVICE = -4
 LIBUSB_ERROR_NOT_FOUND = -5

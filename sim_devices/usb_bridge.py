@@ -22,9 +22,10 @@ import socketserver
 import struct
 import threading
 
+from nlos_lab.sim_devices.sc1 import Gone, NoData, Overflow, Stall
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
+
 from nlos_lab.errors import InvalidParameterError
-from sim_devices.sc1 import Gone, NoData, Overflow, Stall
-from sim_devices.usb_backend import SimUSBBackend
 
 ENV_VAR = "NLOS_SC1_SIM"
 _FRAME = struct.Struct("<II")

@@ -25,7 +25,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture()
 def window(qtbot, tmp_path):
     """The bench window, shown offscreen (GUI tests); Qt is imported only by the tests that use it."""
-    from ui.app import make_window
+    from nlos_lab.ui.app import make_window
 
     win = make_window(output_dir=tmp_path, refresh_ms=40)
     qtbot.addWidget(win)

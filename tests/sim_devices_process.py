@@ -13,7 +13,7 @@ def start_sim_devices(log_path, *args, env=None, timeout_s: float = 60.0):
     running; returns the process, the open log file (the caller closes it) and what the log says by then."""
     log_path = Path(log_path)
     log = log_path.open("w")
-    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "sim-devices", *map(str, args)],
+    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab", "sim-devices", *map(str, args)],
                             stdout=log, stderr=subprocess.STDOUT, env=env)
     deadline = time.monotonic() + timeout_s
     text = ""

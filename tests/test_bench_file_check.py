@@ -237,7 +237,7 @@ def test_an_edited_template_runs_a_preview_scan_on_the_simulated_devices(tmp_pat
         code, out = _check(bench, capsys)
         assert code == 0 and out[0].startswith("OK:"), out
         out_file = tmp_path / "preview.h5"
-        res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", "preview",
+        res = subprocess.run([sys.executable, "-m", "nlos_lab", "scan", "--protocol", "preview",
                               "--galvo", pty, "--camera", camera, "--camera-sim", bridge, "--bench", str(bench),
                               "--out", str(out_file)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr

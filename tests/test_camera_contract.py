@@ -11,9 +11,13 @@ import threading
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.drivers.sc1 import SC1Camera
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.sc1 import READOUT_S, FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
+from nlos_lab.sim_devices.usb_bridge import DeviceServer, backend_for
 
-from drivers.remoteex import RemoteExCamera
-from drivers.sc1 import SC1Camera
 from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraBusyError,
@@ -23,10 +27,6 @@ from nlos_lab.acquisition.devices import (
     TriggerMode,
 )
 from nlos_lab.errors import DeviceNotFoundError, DeviceStateError, InvalidParameterError
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.sc1 import READOUT_S, FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
-from sim_devices.usb_backend import SimUSBBackend
-from sim_devices.usb_bridge import DeviceServer, backend_for
 
 W, H = 12, 10
 SERIAL = "SC1-CONTRACT"
@@ -278,12 +278,12 @@ def test_sim_devices_process_serves_the_camera_and_galvo_to_another_process(tmp_
     import subprocess
     import sys
 
-    from drivers.gd2 import GD2Galvo
-    from drivers.probe_camera import probe_camera
-    from sim_devices.usb_bridge import backend_from_env
+    from nlos_lab.drivers.gd2 import GD2Galvo
+    from nlos_lab.drivers.probe_camera import probe_camera
+    from nlos_lab.sim_devices.usb_bridge import backend_from_env
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_devices.run_rig", "--pixels", "24", "--bins", "128", "--scene", "patch",
+        [sys.executable, "-m", "nlos_lab.sim_devices.run_rig", "--pixels", "24", "--bins", "128", "--scene", "patch",
          "--duration-s", "120", "--link-dir", str(tmp_path)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

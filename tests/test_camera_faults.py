@@ -5,8 +5,11 @@ import errno
 import numpy as np
 import pytest
 import usb.core
+from nlos_lab.drivers.sc1 import SC1Camera
+from nlos_lab.sim_devices.sc1 import FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
+from nlos_lab.sim_devices.usb_bridge import DeviceServer, backend_for
 
-from drivers.sc1 import SC1Camera
 from nlos_lab.acquisition.devices import (
     CameraBusyError,
     CameraDisconnectedError,
@@ -25,9 +28,6 @@ from nlos_lab.errors import (
     DeviceTimeoutError,
     InvalidParameterError,
 )
-from sim_devices.sc1 import FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
-from sim_devices.usb_backend import SimUSBBackend
-from sim_devices.usb_bridge import DeviceServer, backend_for
 
 W, H = 16, 12
 

@@ -10,12 +10,12 @@ import zlib
 import numpy as np
 import pytest
 import usb.core
+from nlos_lab.drivers import sc1_protocol as proto
+from nlos_lab.drivers.sc1 import SC1Camera, parse_address
+from nlos_lab.sim_devices.sc1 import FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
 
-from drivers import sc1_protocol as proto
-from drivers.sc1 import SC1Camera, parse_address
 from nlos_lab.errors import DeviceProtocolError, InvalidParameterError
-from sim_devices.sc1 import FrameContext, SC1Firmware, ramp_pattern, sweep_time_axis_s
-from sim_devices.usb_backend import SimUSBBackend
 
 W, H = 8, 6
 

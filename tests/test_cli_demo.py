@@ -1,7 +1,7 @@
 """`nlos-lab demo` (the README's main job) writes a valid scan, reconstruction, PLY and PNG and says where."""
 
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import read_reconstruction
 

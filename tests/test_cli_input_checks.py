@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import read_reconstruction
@@ -135,9 +135,10 @@ def test_a_partial_scan_is_reconstructed_with_a_warning_and_recorded_as_partial(
 def test_scan_reaches_the_simulated_camera_named_by_the_environment(tmp_path, monkeypatch):
     """`scan` on a bench description honours $NLOS_SC1_SIM as `devices probe` does (without it, the SC-1
     would be looked for on the USB bus and not found)."""
+    from nlos_lab.sim_devices.run_rig import start_rig
+    from nlos_lab.sim_devices.usb_bridge import ENV_VAR
+
     from nlos_lab.io.benchfile import write_bench_description
-    from sim_devices.run_rig import start_rig
-    from sim_devices.usb_bridge import ENV_VAR
 
     running = start_rig("patch", n_pixels=64)
     try:

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import read_scan
 
 
@@ -49,6 +49,6 @@ def test_existing_output_is_never_overwritten(tmp_path, capsys):
 
 
 def test_help_names_units():
-    text = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "simulate", "--help"],
+    text = subprocess.run([sys.executable, "-m", "nlos_lab", "simulate", "--help"],
                           capture_output=True, text=True, check=True).stdout
     assert "picoseconds" in text and "metres" in text

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.errors import MalformedItemError
 from nlos_lab.io.scanfile import read_scan
 from nlos_lab.io.ytal import read_ytal

@@ -12,11 +12,11 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.geometry import default_setup, fit_time_window
-from nlos_lab.io.figures import figure_format, reconstruction_figure, write_figure
 from nlos_lab.io.scanfile import write_scan
 from nlos_lab.reconstruct import read_reconstruction, write_reconstruction
+from nlos_lab.reconstruct.figures import figure_format, reconstruction_figure, write_figure
 from nlos_lab.reconstruct.filters import second_derivative_w
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.testing.synthetic import point_scan
@@ -350,7 +350,7 @@ def test_drawing_leaves_no_global_matplotlib_state(recon_path, tmp_path):
         "import sys, matplotlib\n"
         # reading rcParams["backend"] itself would resolve the backend through pyplot
         "before = {k: matplotlib.rcParams[k] for k in matplotlib.rcParams if k != 'backend'}\n"
-        "from nlos_lab.io.figures import write_figure\n"
+        "from nlos_lab.reconstruct.figures import write_figure\n"
         f"write_figure({str(recon_path)!r}, {str(tmp_path / 'f.png')!r})\n"
         "assert 'matplotlib.pyplot' not in sys.modules, [m for m in sys.modules if 'pyplot' in m]\n"
         "changed = [k for k in before if matplotlib.rcParams[k] != before[k]]\n"

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.probe import probe_galvo
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.serial_servers import PtyServer, TcpServer
 
-from drivers.gd2 import GD2Galvo
-from drivers.probe import probe_galvo
 from nlos_lab.acquisition.devices import GalvoScanner, NotArmedError
 from nlos_lab.errors import (
     DeviceStateError,
@@ -20,8 +22,6 @@ from nlos_lab.errors import (
     ServoFaultError,
 )
 from nlos_lab.galvo_optics import default_optics
-from sim_devices.gd2 import SimGD2
-from sim_devices.serial_servers import PtyServer, TcpServer
 
 
 @pytest.fixture(params=["pty", "tcp"])

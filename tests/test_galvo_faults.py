@@ -10,8 +10,11 @@ import os
 import time
 
 import pytest
+from nlos_lab.drivers.gd2 import LINK_ERRORS, GD2Galvo
+from nlos_lab.sim_devices.gd2 import SimGD2, frame_line
+from nlos_lab.sim_devices.gd2_firmware import GD2Firmware
+from nlos_lab.sim_devices.serial_servers import PtyServer, TcpServer
 
-from drivers.gd2 import LINK_ERRORS, GD2Galvo
 from nlos_lab.acquisition.devices import GalvoResetError
 from nlos_lab.errors import (
     DeviceDisconnectedError,
@@ -20,9 +23,6 @@ from nlos_lab.errors import (
     InterlockError,
     ServoFaultError,
 )
-from sim_devices.gd2 import SimGD2, frame_line
-from sim_devices.gd2_firmware import GD2Firmware
-from sim_devices.serial_servers import PtyServer, TcpServer
 
 
 @pytest.fixture(params=["pty", "tcp"])

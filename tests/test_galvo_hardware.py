@@ -10,9 +10,8 @@ from __future__ import annotations
 import os
 
 import pytest
-
-from drivers.gd2 import GD2Galvo
-from drivers.probe import probe_galvo
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.probe import probe_galvo
 
 PORT = os.environ.get("NLOS_GD2_PORT")
 

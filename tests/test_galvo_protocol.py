@@ -13,9 +13,10 @@ import threading
 import time
 
 import pytest
+from nlos_lab.drivers import gd2_protocol as proto
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.sim_devices.serial_servers import PtyPort
 
-from drivers import gd2_protocol as proto
-from drivers.gd2 import GD2Galvo
 from nlos_lab.acquisition.devices import GalvoCommandError, GalvoResetError, NotArmedError
 from nlos_lab.errors import (
     DeviceNotFoundError,
@@ -25,7 +26,6 @@ from nlos_lab.errors import (
     LimitError,
     ServoFaultError,
 )
-from sim_devices.serial_servers import PtyPort
 
 BANNER = b"GD2 READY*5A\n"
 # the driver's open: banner, identity, then the interface syncs VPD, limits and status

@@ -3,10 +3,10 @@ simulated devices), pause/resume/abort, faults and errors shown in the window, t
 
 import numpy as np
 import pytest
+from nlos_lab.ui.app import make_window
 from tiny_protocol import tiny_protocol
 
 from nlos_lab.io.scanfile import read_scan
-from ui.app import make_window
 
 pytest.importorskip("pytestqt")
 
@@ -220,8 +220,9 @@ def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_p
     `nlos-lab scan --sim` would; a --scene that contradicts the protocol's is refused before any window."""
     import argparse
 
+    from nlos_lab.ui.cli import add_arguments
+
     from nlos_lab.errors import NlosLabError
-    from ui.cli import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -240,7 +241,7 @@ def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_p
 
 
 def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
-    """``ui.app.main`` in its own process (its own QApplication): on the simulated rig, closed after 1.5 s."""
+    """``nlos_lab.ui.app.main`` in its own process (its own QApplication): on the simulated rig, closed after 1.5 s."""
     import os
     import subprocess
     import sys
@@ -249,7 +250,7 @@ def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
     root = Path(__file__).resolve().parents[1]
     code = ("import sys\n"
             "from PySide6 import QtCore, QtWidgets\n"
-            "from ui.app import main\n"
+            "from nlos_lab.ui.app import main\n"
             "app = QtWidgets.QApplication([])\n"
             "QtCore.QTimer.singleShot(1500, lambda: [w.close() for w in app.topLevelWidgets()])\n"
             "sys.exit(main(sim=True))\n")
@@ -267,11 +268,12 @@ def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, windo
     """The "real devices" path: the GD-2 driver on the rig's pseudo-terminal, the SC-1 driver through the
     camera bridge named by $NLOS_SC1_SIM (as `nlos-lab sim-devices` serves them), the bench geometry from a
     scan file of the same bench; then a dry run of a protocol on it."""
+    from nlos_lab.sim_devices.run_rig import start_rig
+    from nlos_lab.sim_devices.usb_bridge import ENV_VAR
+
     from nlos_lab.io.scanfile import write_scan
     from nlos_lab.scenes import make_scene
     from nlos_lab.simulate import simulate_scan
-    from sim_devices.run_rig import start_rig
-    from sim_devices.usb_bridge import ENV_VAR
 
     geometry = tmp_path / "bench.h5"
     write_scan(geometry, simulate_scan(make_scene("patch"), n_positions=2, seed=0))
@@ -304,8 +306,9 @@ def test_the_gui_command_without_a_display_says_what_to_do(monkeypatch):
     import argparse
     import sys
 
+    from nlos_lab.ui.cli import add_arguments, run
+
     from nlos_lab.errors import NlosLabError
-    from ui.cli import add_arguments, run
 
     if not sys.platform.startswith("linux"):
         pytest.skip("the display check is for Linux")

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from nlos_lab.ui.world_frame import world_views
 
 from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
 from nlos_lab.scenes import make_scene
 from nlos_lab.simulate import simulate_scan
-from ui.world_frame import world_views
 
 pytest.importorskip("pytestqt")
 WAIT_MS = 30_000

@@ -4,10 +4,9 @@ remembered in QSettings (a temporary INI file here: the tests never touch the us
 
 import pyqtgraph as pg
 import pytest
+from nlos_lab.ui.app import make_window
+from nlos_lab.ui.settings import ENV_VAR, user_settings
 from PySide6 import QtCore
-
-from ui.app import make_window
-from ui.settings import ENV_VAR, user_settings
 
 pytest.importorskip("pytestqt")
 

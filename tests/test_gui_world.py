@@ -103,7 +103,7 @@ def test_every_view_states_its_unit_and_placeholders_make_sense(qtbot, window, t
 
 
 def test_proposed_file_names_count_on_instead_of_piling_up_suffixes(tmp_path):
-    from ui.panels import unique_path
+    from nlos_lab.ui.panels import unique_path
 
     base = tmp_path / "paper-60.h5"
     assert unique_path(base) == base
@@ -209,8 +209,9 @@ def test_world_frame_images_put_each_voxel_where_it_is_in_the_world(tilt_deg):
     """A grid turned by 180° about the wall normal (u = −x, v = −y), optionally with w tilted by ``tilt_deg``
     towards x: one bright voxel must appear in the max projection at its own world (x, y), and a column's
     surface point at the (x, y) where that column is ``depth`` from the wall, valued by that depth."""
+    from nlos_lab.ui.world_frame import column_points, world_views
+
     from nlos_lab.reconstruct.grid import VoxelGrid
-    from ui.world_frame import column_points, world_views
 
     t = np.radians(tilt_deg)
     w = np.array([np.sin(t), 0.0, np.cos(t)])

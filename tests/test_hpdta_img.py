@@ -15,19 +15,19 @@ import sys
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.rig import Rig
+from nlos_lab.sim_devices.serve import start_galvo_servers
 
-from drivers.gd2 import GD2Galvo
-from drivers.remoteex import RemoteExCamera
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanRunner
 from nlos_lab.errors import ImgFileError
 from nlos_lab.io.benchfile import write_bench_description
 from nlos_lab.io.hpdta_img import ImgFile, import_img_set, read_img, write_img
 from nlos_lab.io.scanfile import read_scan
-from sim_devices.gd2 import SimGD2
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.rig import Rig
-from sim_devices.serve import start_galvo_servers
 
 PROTOCOL = """
 name = "img-roundtrip"
@@ -44,7 +44,7 @@ scene = "patch"
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "nlos_lab.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "nlos_lab", *map(str, args)], capture_output=True, text=True,
                           timeout=120)
 
 

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("nlos_lab", "drivers", "sim_devices", "ui")
 COMPOSITION_ROOT = "nlos_lab.app"
 CORE_FORBIDDEN = ("drivers", "sim_devices", "ui", COMPOSITION_ROOT, "PySide6", "pyqtgraph", "serial", "usb")
-SHIMS = {"nlos_lab.cli": "nlos_lab.app.cli", "nlos_lab.scripting": "nlos_lab.app.scripting",
+SHIMS = {"nlos_lab.cli": "nlos_lab.app.cli", "nlos_lab.app.scripting": "nlos_lab.app.scripting",
          **{f"nlos_lab.{old}": f"nlos_lab.{new}" for old, new in (
              ("scanfile", "io.scanfile"), ("benchfile", "io.benchfile"),
              ("hpdta_img", "io.hpdta_img"), ("figures", "io.figures"), ("devices", "acquisition.devices"),
@@ -236,8 +236,9 @@ def test_the_checker_sees_the_composition_root_wiring_the_devices():
     """Guard against a checker that finds nothing because it reads nothing: the composition root's own
     imports of the drivers and simulators are seen (and allowed there)."""
     targets = {(i.module, i.target) for i in imports(ROOT)}
-    assert ("nlos_lab.app.bench", "drivers.gd2") in targets and ("nlos_lab.app.bench", "sim_devices.rig") in targets
-    assert ("ui.session", "nlos_lab.app.bench") in targets
+    assert ("nlos_lab.app.bench", "nlos_lab.drivers.gd2") in targets
+    assert ("nlos_lab.app.bench", "nlos_lab.sim_devices.rig") in targets
+    assert ("nlos_lab.ui.session", "nlos_lab.app.bench") in targets
 
 
 # --- planted violations, in a copy of the tree ----------------------------------------------------------------
@@ -254,11 +255,11 @@ def _append(path: Path, text: str) -> None:
 
 def test_a_core_module_importing_a_driver_inside_a_function_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
-    _append(root / "nlos_lab" / "geometry.py", "\n\ndef _planted():\n    from drivers.gd2 import GD2Galvo\n\n"
+    _append(root / "nlos_lab" / "geometry.py", "\n\ndef _planted():\n    from nlos_lab.drivers.gd2 import GD2Galvo\n\n"
                                                "    return GD2Galvo\n")
     found = layer_violations(root)
     assert len(found) == 1
-    assert "nlos_lab/geometry.py" in found[0] and "imports drivers.gd2" in found[0]
+    assert "nlos_lab/geometry.py" in found[0] and "imports nlos_lab.drivers.gd2" in found[0]
     assert "the core never imports drivers" in found[0]
 
 
@@ -277,9 +278,9 @@ def test_the_core_reaching_qt_the_transports_or_the_composition_root_is_reported
 
 def test_a_driver_importing_a_simulator_and_back_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
-    _append(root / "drivers" / "gd2.py", "\n\ndef _planted():\n    from sim_devices.gd2 import SimGD2\n\n"
+    _append(root / "drivers" / "gd2.py", "\n\ndef _planted():\n    from nlos_lab.sim_devices.gd2 import SimGD2\n\n"
                                          "    return SimGD2\n")
-    _append(root / "sim_devices" / "rig.py", "\nimport drivers.sc1  # noqa\n")
+    _append(root / "sim_devices" / "rig.py", "\nimport nlos_lab.drivers.sc1  # noqa\n")
     found = layer_violations(root)
     assert any("drivers/gd2.py" in f and "drivers never imports sim_devices" in f for f in found), found
     assert any("sim_devices/rig.py" in f and "sim_devices never imports drivers" in f for f in found), found
@@ -294,7 +295,7 @@ def test_a_shim_that_grows_code_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
     _append(root / "nlos_lab" / "scripting.py", "\n\ndef helper():\n    return 1\n")
     assert layer_violations(root) == [
-        "nlos_lab/scripting.py: the shim nlos_lab.scripting holds more than re-exports of nlos_lab.app.scripting"]
+        "nlos_lab/scripting.py: the shim nlos_lab.app.scripting holds more than re-exports of nlos_lab.app.scripting"]
 
 
 def test_a_moved_module_shim_that_imports_elsewhere_or_grows_code_is_reported(tmp_path):

@@ -3,11 +3,16 @@ simulators and the drivers accept exactly the table's values and refuse the firs
 model with its own table (Hamamatsu RemoteEx) is validated against that table, not the SC-1's."""
 
 import pytest
+from nlos_lab.drivers import sc1_protocol as sc1_proto
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.drivers.sc1 import SC1Camera
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.sc1 import SC1Firmware
+from nlos_lab.sim_devices.serial_servers import TcpServer
+from nlos_lab.sim_devices.usb_backend import SimUSBBackend
 
-from drivers import sc1_protocol as sc1_proto
-from drivers.gd2 import GD2Galvo
-from drivers.remoteex import RemoteExCamera
-from drivers.sc1 import SC1Camera
 from nlos_lab.acquisition.devices import validate_camera_setting
 from nlos_lab.acquisition.limits import (
     DEFAULT_CAMERA_LIMITS,
@@ -23,11 +28,6 @@ from nlos_lab.errors import (
     LimitError,
     ProtocolFileError,
 )
-from sim_devices.gd2 import SimGD2
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.sc1 import SC1Firmware
-from sim_devices.serial_servers import TcpServer
-from sim_devices.usb_backend import SimUSBBackend
 
 SCAN = "[scan]\npositions = 4\n"
 NUMERIC = [lim.name for lim in SC1_LIMITS.items if lim.minimum is not None and lim.name != "n_frames"]

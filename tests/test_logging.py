@@ -58,7 +58,7 @@ def test_log_file_receives_the_drivers_debug_lines(tmp_path, capsys, where):
     option = ["--log", str(log_file)]
     assert main(option + command if where == "before" else command + option) == 2
     text = log_file.read_text()
-    assert re.search(rf"DEBUG +drivers\.gd2 .*{re.escape(MISSING_PORT)}.* cannot be opened", text)
+    assert re.search(rf"DEBUG +nlos_lab\.drivers\.gd2 .*{re.escape(MISSING_PORT)}.* cannot be opened", text)
     assert "DEBUG" not in capsys.readouterr().err          # the default level on stderr stays WARNING
 
 
@@ -67,7 +67,7 @@ def test_verbose_shows_debug_lines_on_stderr(capsys, where):
     command = ["devices", "probe", "--galvo", MISSING_PORT]
     assert main(["--verbose", *command] if where == "before" else [*command, "--verbose"]) == 2
     err = capsys.readouterr().err
-    assert re.search(r"DEBUG +drivers\.gd2 .* cannot be opened", err)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.gd2 .* cannot be opened", err)
     assert err.strip().splitlines()[-1].startswith("nlos-lab devices: error:")
 
 
@@ -76,12 +76,12 @@ def test_a_command_leaves_no_handler_behind_and_debug_off():
     main(["devices", "probe", "--galvo", MISSING_PORT, "--verbose"])
     for name in logs.LAYERS:
         assert logging.getLogger(name).handlers == before[name]
-    for name in ("drivers.gd2", "drivers.sc1", "nlos_lab.acquisition.sequencer"):
+    for name in ("nlos_lab.drivers.gd2", "nlos_lab.drivers.sc1", "nlos_lab.acquisition.sequencer"):
         assert not logging.getLogger(name).isEnabledFor(logging.DEBUG), name
 
 
 def test_debug_is_enabled_only_while_a_handler_wants_it(tmp_path):
-    galvo = logging.getLogger("drivers.gd2")
+    galvo = logging.getLogger("nlos_lab.drivers.gd2")
     with logs.configured():
         assert not galvo.isEnabledFor(logging.DEBUG)       # nothing formats the exchanges at the default level
         assert galvo.isEnabledFor(logging.WARNING)
@@ -124,10 +124,10 @@ def test_a_scan_appends_its_log_beside_the_scan_file_also_on_resume(tmp_path, mo
     assert re.search(rf"INFO +nlos_lab\.app\.logs .*starting scan {re.escape(str(out))}", first)
     assert re.search(rf"INFO +nlos_lab\.app\.logs .*resuming scan {re.escape(str(out))}", text[len(first):])
     # the device exchanges, from the drivers' loggers at DEBUG: commands sent, replies received
-    assert re.search(r"DEBUG +drivers\.gd2 .* -> b'MOVE -?\d+ -?\d+\*", text)
-    assert re.search(r"DEBUG +drivers\.gd2 .* <- b'OK \d+\*", text)
-    assert re.search(r"DEBUG +drivers\.sc1 .* START 1 frames .* ->", text)
-    assert re.search(r"DEBUG +drivers\.sc1 .* frame \d+ received \(\d+ bytes", text)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.gd2 .* -> b'MOVE -?\d+ -?\d+\*", text)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.gd2 .* <- b'OK \d+\*", text)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.sc1 .* START 1 frames .* ->", text)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.sc1 .* frame \d+ received \(\d+ bytes", text)
     # the sequencer's positions: every one started and accepted, in one run or the other
     n = read_scan(out).acquired.size
     started = {int(m) for m in re.findall(r"sequencer .*\[position_started\] position (\d+):", text)}
@@ -139,14 +139,14 @@ def test_a_scan_appends_its_log_beside_the_scan_file_also_on_resume(tmp_path, mo
 
 def test_a_log_file_that_cannot_be_written_any_more_says_so_once(tmp_path, capsys, monkeypatch):
     with logs.configured(log_file=tmp_path / "full.log"):
-        handler = next(h for h in logging.getLogger("drivers").handlers if isinstance(h, logging.FileHandler))
+        handler = next(h for h in logging.getLogger("nlos_lab").handlers if isinstance(h, logging.FileHandler))
 
         def refuse(*args):
             raise OSError(28, "No space left on device")
 
         monkeypatch.setattr(handler.stream, "write", refuse)
         for i in range(5):
-            logging.getLogger("drivers.gd2").debug("line %d", i)
+            logging.getLogger("nlos_lab.drivers.gd2").debug("line %d", i)
     err = capsys.readouterr().err
     assert err.count("cannot write the log file") == 1 and "No space left" in err and "Traceback" not in err
 
@@ -159,20 +159,20 @@ def test_the_demo_writes_a_fresh_scan_log_beside_its_scan(tmp_path, capsys):
     assert main(argv) == 0
     text = (out / "demo-scan.log").read_text()
     assert "an earlier demo's log" not in text               # the demo starts a new scan, and a new log
-    assert re.search(r"DEBUG +drivers\.gd2 .* -> b'MOVE ", text)
+    assert re.search(r"DEBUG +nlos_lab\.drivers\.gd2 .* -> b'MOVE ", text)
     assert len(re.findall(r"sequencer .*\[accepted\] position \d+:", text)) == 12
 
 
 def test_a_resent_galvo_command_and_a_reconnect_are_warnings(tmp_path, caplog):
-    from drivers.gd2 import GD2Galvo
-    from sim_devices.gd2 import SimGD2
-    from sim_devices.serial_servers import TcpServer
+    from nlos_lab.drivers.gd2 import GD2Galvo
+    from nlos_lab.sim_devices.gd2 import SimGD2
+    from nlos_lab.sim_devices.serial_servers import TcpServer
 
     sim = SimGD2()
     server = TcpServer(sim)
     galvo = GD2Galvo(server.url, reply_timeout_s=0.15, retries=2)
     try:
-        with caplog.at_level(logging.DEBUG, logger="drivers"):
+        with caplog.at_level(logging.DEBUG, logger="nlos_lab.drivers"):
             galvo.open()
             galvo.arm()
             sim.drop_replies(1, command="MOVE")
@@ -181,16 +181,16 @@ def test_a_resent_galvo_command_and_a_reconnect_are_warnings(tmp_path, caplog):
     finally:
         galvo.close()
         server.stop()
-    records = [(r.name, r.levelno, r.getMessage()) for r in caplog.records if r.name == "drivers.gd2"]
-    assert ("drivers.gd2", logging.WARNING,
+    records = [(r.name, r.levelno, r.getMessage()) for r in caplog.records if r.name == "nlos_lab.drivers.gd2"]
+    assert ("nlos_lab.drivers.gd2", logging.WARNING,
             f"GD-2 on {server.url!r}: no reply to 'MOVE 100 -200' (attempt 1 of 3); resending") in records
-    assert ("drivers.gd2", logging.WARNING, f"GD-2 on {server.url!r}: reconnecting") in records
+    assert ("nlos_lab.drivers.gd2", logging.WARNING, f"GD-2 on {server.url!r}: reconnecting") in records
     sent = [m for _, level, m in records if level == logging.DEBUG and " -> b'MOVE 100 -200*" in m]
     assert len(sent) == 2                                    # the command, then its resend
 
 
 def test_warnings_reach_stderr_by_default_in_the_short_form(capsys):
     with logs.configured():
-        logging.getLogger("drivers.gd2").warning("GD-2 on %r: reconnecting", "/dev/ttyUSB0")
-        logging.getLogger("drivers.gd2").info("not shown")
-    assert capsys.readouterr().err == "WARNING drivers.gd2: GD-2 on '/dev/ttyUSB0': reconnecting\n"
+        logging.getLogger("nlos_lab.drivers.gd2").warning("GD-2 on %r: reconnecting", "/dev/ttyUSB0")
+        logging.getLogger("nlos_lab.drivers.gd2").info("not shown")
+    assert capsys.readouterr().err == "WARNING nlos_lab.drivers.gd2: GD-2 on '/dev/ttyUSB0': reconnecting\n"

@@ -62,7 +62,7 @@ def test_a_registered_method_is_a_sweep_setting(toy, tmp_path):
 
 
 def test_a_registered_method_is_in_the_window_menu(toy, qtbot):
-    from ui.postscan import ReconstructPanel
+    from nlos_lab.ui.postscan import ReconstructPanel
 
     panel = ReconstructPanel()
     qtbot.addWidget(panel)

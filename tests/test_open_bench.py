@@ -5,7 +5,7 @@ camera bridge, as `nlos-lab sim-devices` serves it."""
 import numpy as np
 import pytest
 
-from nlos_lab import scripting
+from nlos_lab.app import scripting
 from nlos_lab.app.bench import SimBench, open_bench, real_geometry
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup
@@ -37,7 +37,7 @@ def test_unclear_bench_requests_are_refused_with_what_is_wrong(tmp_path):
 def test_a_real_bench_from_a_bench_file_over_the_camera_bridge(tmp_path):
     """The path of `nlos-lab scan --galvo --camera --camera-sim --bench`: the GD-2 driver on the rig's pty,
     the SC-1 driver through the bridge, the geometry exactly as the bench file states it."""
-    from sim_devices.run_rig import start_rig
+    from nlos_lab.sim_devices.run_rig import start_rig
 
     rig = start_rig("patch", n_pixels=32, n_bins=64, remoteex_port=None)
     try:
@@ -71,8 +71,9 @@ def test_the_simulated_bench_and_a_geometry_given_as_values():
 def test_devices_probe_reaches_the_camera_as_a_scan_does(capsys):
     """`nlos-lab devices probe --camera VID:PID --camera-sim HOST:PORT` takes the camera's transport from the
     same place as a scan (the bridge to `nlos-lab sim-devices`) and prints what the camera says."""
-    from nlos_lab.cli import main
-    from sim_devices.run_rig import start_rig
+    from nlos_lab.sim_devices.run_rig import start_rig
+
+    from nlos_lab.app.cli import main
 
     rig = start_rig("patch", n_pixels=32, n_bins=64, remoteex_port=None)
     try:

@@ -161,7 +161,7 @@ def test_the_crashing_file_no_longer_kills_the_process(tmp_path, scan):
     (exit status 2, one line); a signal would show as a negative return code."""
     path = write_scan(tmp_path / "tiny.h5", scan)
     _replace(path, "/streak/time_bin", 1e-22)
-    proc = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "reconstruct", str(path), "--out",
+    proc = subprocess.run([sys.executable, "-m", "nlos_lab", "reconstruct", str(path), "--out",
                            str(tmp_path / "r.h5"), "--preset", "fast", "--box", "-0.02", "0.02", "-0.02", "0.02",
                            "0.2", "0.24"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
@@ -235,7 +235,7 @@ def test_partly_saturated_scans_are_reported_in_summary_and_file(tmp_path, scan,
     """A saturated block of 8 bins is counted in its position only; then a third of one position's used
     pixels at full scale (8 % of all used bins): above the 1 % warning share, below refusal, so the CLI
     summary warns naming the position and the reconstruction file records the share overall and per position."""
-    from nlos_lab.cli import main
+    from nlos_lab.app.cli import main
     from nlos_lab.reconstruct.recfile import read_reconstruction
 
     part = simulate_scan("patch", setup=scan.setup, seed=3)

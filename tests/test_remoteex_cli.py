@@ -26,7 +26,7 @@ scene = "patch"
 
 
 def _cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "nlos_lab.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "nlos_lab", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout)
 
 

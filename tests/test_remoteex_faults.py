@@ -7,16 +7,16 @@ import threading
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.sc1 import FrameContext, ramp_pattern
 
-from drivers.remoteex import RemoteExCamera
 from nlos_lab.acquisition.devices import (
     AcquisitionAbortedError,
     CameraValueRefusedError,
     FrameTransferError,
 )
 from nlos_lab.errors import DeviceDisconnectedError, DeviceNotFoundError, DeviceTimeoutError
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.sc1 import FrameContext, ramp_pattern
 
 W, H = 16, 12
 

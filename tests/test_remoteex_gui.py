@@ -2,9 +2,9 @@
 connects the GD-2 (simulated, on a pty) and a Hamamatsu streak system (simulated RemoteEx server) and shows
 the camera's identity and readout."""
 
-from sim_devices.gd2 import SimGD2
-from sim_devices.remoteex import SimRemoteEx
-from sim_devices.serve import start_galvo_servers
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.remoteex import SimRemoteEx
+from nlos_lab.sim_devices.serve import start_galvo_servers
 
 
 def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):

@@ -10,8 +10,8 @@ import threading
 import tracemalloc
 
 import pytest
+from nlos_lab.drivers.remoteex import RemoteExCamera
 
-from drivers.remoteex import RemoteExCamera
 from nlos_lab.errors import DeviceProtocolError
 
 LIMIT_BYTES = 10 * 1024 * 1024

@@ -10,8 +10,8 @@ import struct
 
 import numpy as np
 import pytest
+from nlos_lab.drivers import remoteex_protocol as proto
 
-from drivers import remoteex_protocol as proto
 from nlos_lab.errors import DeviceProtocolError
 
 # manual: DevParamInfoEx, type 1 (numeric) and type 2 (list)

@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 import pytest
+from nlos_lab.drivers import remoteex_protocol as proto
+from nlos_lab.drivers.remoteex import RemoteExCamera, parse_address
 
-from drivers import remoteex_protocol as proto
-from drivers.remoteex import RemoteExCamera, parse_address
 from nlos_lab.acquisition.devices import (
     CameraBusyError,
     CameraSettings,

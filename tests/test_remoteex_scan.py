@@ -17,9 +17,13 @@ import sys
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.remoteex import SimRemoteEx, scaling_table_s
+from nlos_lab.sim_devices.rig import Rig
+from nlos_lab.sim_devices.serve import start_galvo_servers
 
-from drivers.gd2 import GD2Galvo
-from drivers.remoteex import RemoteExCamera
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanRunner
 from nlos_lab.io.scanfile import read_scan
@@ -27,10 +31,6 @@ from nlos_lab.reconstruct import read_reconstruction
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
 from nlos_lab.scan import GroundTruth
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
-from sim_devices.gd2 import SimGD2
-from sim_devices.remoteex import SimRemoteEx, scaling_table_s
-from sim_devices.rig import Rig
-from sim_devices.serve import start_galvo_servers
 
 PROTOCOL = """
 name = "letters-remoteex"
@@ -84,7 +84,7 @@ def test_the_scan_stores_the_cameras_non_linear_time_axis(scanned):
 def test_nlos_lab_reconstruct_finds_each_letter_at_its_depth_within_1mm(scanned, tmp_path):
     out = scanned[0]
     recon_path = tmp_path / "recon.h5"
-    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "reconstruct", str(out), "--out", str(recon_path),
+    res = subprocess.run([sys.executable, "-m", "nlos_lab", "reconstruct", str(out), "--out", str(recon_path),
                           "--preset", "balanced"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     points = read_reconstruction(recon_path).points

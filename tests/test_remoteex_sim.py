@@ -7,11 +7,11 @@ import socket
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.probe_camera import probe_camera
+from nlos_lab.drivers.remoteex import RemoteExCamera
+from nlos_lab.sim_devices.remoteex import SimRemoteEx, scaling_table_s
 
-from drivers.probe_camera import probe_camera
-from drivers.remoteex import RemoteExCamera
 from nlos_lab.errors import DeviceProtocolError
-from sim_devices.remoteex import SimRemoteEx, scaling_table_s
 
 W, H = 8, 6
 

@@ -10,15 +10,15 @@ moves across pixels by offset / pixel pitch and in time by the change of |B - P|
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.sc1 import SC1Camera
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.rig import Rig
+from nlos_lab.sim_devices.serial_servers import PtyServer
 
-from drivers.gd2 import GD2Galvo
-from drivers.sc1 import SC1Camera
 from nlos_lab.geometry import C_M_PER_S, default_setup
 from nlos_lab.noise import NoiseModel
 from nlos_lab.scenes import Scene
-from sim_devices.gd2 import SimGD2
-from sim_devices.rig import Rig
-from sim_devices.serial_servers import PtyServer
 
 HIDDEN = np.array([0.01, 0.0, 0.25])
 QUIET = NoiseModel(jitter_rms_s=0.0, power_rms=0.0, dark_counts_per_bin=0.0, shot_noise=False,

@@ -28,7 +28,7 @@ scene = "patch"
 
 
 def nlos(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "nlos_lab.cli", *args], capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "nlos_lab", *args], capture_output=True, text=True, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def test_killed_scan_keeps_its_positions_and_resume_completes_it(tmp_path, unint
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "scan.h5"
     with (tmp_path / "stderr.txt").open("w") as err_file:
-        proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol",
+        proc = subprocess.Popen([sys.executable, "-m", "nlos_lab", "scan", "--protocol",
                                  str(tmp_path / "p.toml"), "--sim", "--seed", "7", "--out", str(out),
                                  "--realistic-timing"], stdout=subprocess.DEVNULL, stderr=err_file)
     seen = []                                   # what a SWMR reader sees while the scan runs

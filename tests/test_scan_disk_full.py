@@ -30,7 +30,7 @@ def _limit_file_size():
 def test_a_refused_write_stops_the_scan_and_keeps_what_was_written(tmp_path):
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "full.h5"
-    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", str(tmp_path / "p.toml"),
+    res = subprocess.run([sys.executable, "-m", "nlos_lab", "scan", "--protocol", str(tmp_path / "p.toml"),
                           "--sim", "--out", str(out)], capture_output=True, text=True, preexec_fn=_limit_file_size,
                          timeout=120)
     assert res.returncode == 2, res.stderr

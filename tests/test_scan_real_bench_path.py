@@ -37,7 +37,7 @@ def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):
     pty, camera, bridge, bench = sim_devices
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "remote.h5"
-    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", str(tmp_path / "p.toml"),
+    res = subprocess.run([sys.executable, "-m", "nlos_lab", "scan", "--protocol", str(tmp_path / "p.toml"),
                           "--galvo", pty, "--camera", camera, "--camera-sim", bridge, "--bench", str(bench),
                           "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -46,7 +46,7 @@ def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):
 
 
 def test_a_real_bench_needs_its_devices_and_description(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", "preview",
+    res = subprocess.run([sys.executable, "-m", "nlos_lab", "scan", "--protocol", "preview",
                           "--galvo", "/dev/null", "--out", str(tmp_path / "x.h5")], capture_output=True, text=True)
     assert res.returncode == 2
     assert res.stderr.strip().endswith("--camera, --bench missing")

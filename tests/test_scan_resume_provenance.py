@@ -10,12 +10,12 @@ import shutil
 
 import numpy as np
 import pytest
+from nlos_lab.drivers.gd2 import GD2Galvo
 
-from drivers.gd2 import GD2Galvo
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import ScanRunner, read_resume_info
 from nlos_lab.app.bench import open_sim_bench
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.errors import SequencerError
 from nlos_lab.geometry import default_setup
 from nlos_lab.io.scanfile import open_scan_file, read_scan, write_scan
@@ -93,7 +93,7 @@ def test_stopped_scan_resumed_equals_an_uninterrupted_one(files, partial, tmp_pa
 
 
 def test_a_script_resumes_on_the_rig_the_file_records(files, partial):
-    from nlos_lab.scripting import open_sim_bench_to_resume, run_protocol
+    from nlos_lab.app.scripting import open_sim_bench_to_resume, run_protocol
 
     with open_sim_bench_to_resume(partial) as bench:
         result = run_protocol(None, bench, partial, resume=True)
@@ -155,8 +155,9 @@ def test_a_resume_that_fails_before_writing_says_the_file_is_unchanged(partial, 
 
 
 def test_a_new_scan_that_fails_before_creating_its_file_says_nothing_was_written(tmp_path, capsys):
+    from nlos_lab.sim_devices.rig import Rig
+
     from nlos_lab.io.benchfile import write_bench_description
-    from sim_devices.rig import Rig
 
     rig = Rig("patch")
     write_bench_description(tmp_path / "bench.toml", rig.setup, rig.time_origin_s, rig.calibration_spot,

@@ -11,11 +11,11 @@ import time
 
 import h5py
 import pytest
+from nlos_lab.sim_devices.serve import LINK_DIR_PREFIX, OWNER_FILE, UNOWNED_GRACE_S, remove_stale_link_folders
 from sim_devices_process import start_sim_devices
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import read_scan
-from sim_devices.serve import LINK_DIR_PREFIX, OWNER_FILE, UNOWNED_GRACE_S, remove_stale_link_folders
 
 PROTOCOL = """
 name = "leftovers"
@@ -107,7 +107,7 @@ def test_a_signal_during_a_scan_keeps_the_file_prints_the_resume_command_and_lea
     the file holds and how to finish it, and the file resumes to completion."""
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "scan.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab.cli", "scan", "--protocol", str(tmp_path / "p.toml"),
+    proc = subprocess.Popen([sys.executable, "-m", "nlos_lab", "scan", "--protocol", str(tmp_path / "p.toml"),
                              "--sim", "--realistic-timing", "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp)})
     deadline = time.monotonic() + 120

@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
-from nlos_lab.cli import main
+from nlos_lab.app.cli import main
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import write_scan

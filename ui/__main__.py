@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from ui.cli import add_arguments, run
+from nlos_lab.ui.cli import add_arguments, run
 
 parser = argparse.ArgumentParser(prog="python -m ui", description="nlos-lab bench window")
 add_arguments(parser)

@@ -12,11 +12,12 @@ def make_window(*, sim: bool = False, scene: str | None = None, seed: int = 0, p
 
     The simulated scene is the protocol's [simulation] scene when it names one (as for ``nlos-lab scan
     --sim``), else ``scene`` (default patch); a ``scene`` that contradicts the protocol's is refused.
-    ``settings`` (a QSettings, see ui.settings): where the window remembers its layout and the last protocol
+    ``settings`` (a QSettings, see nlos_lab.ui.settings): where the window remembers its layout and the last protocol
     and files; None (the default: tests, screenshots) remembers nothing.
     """
+    from nlos_lab.ui.main_window import MainWindow
+
     from nlos_lab.errors import InvalidParameterError, NlosLabError
-    from ui.main_window import MainWindow
 
     if protocol and scene:
         from nlos_lab.acquisition.protocols import load_protocol
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None, sim: bool = False, *, scene: str | None 
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication(
         [sys.argv[0] if sys.argv else "nlos-lab", *(argv or [])])
-    from ui.settings import ORGANISATION, user_settings
+    from nlos_lab.ui.settings import ORGANISATION, user_settings
 
     app.setApplicationName("nlos-lab")
     app.setOrganizationName(ORGANISATION)

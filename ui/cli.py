@@ -35,7 +35,7 @@ def run(args) -> int:
         raise NlosLabError("no display to open the window on (neither DISPLAY nor WAYLAND_DISPLAY is set); "
                            "run it in a desktop session, or set QT_QPA_PLATFORM=offscreen to run without one")
     try:
-        from ui.app import main
+        from nlos_lab.ui.app import main
     except ImportError as err:
         raise NlosLabError(f"the bench window needs PySide6 and pyqtgraph ({err}); install nlos-lab's "
                            "dependencies: pip install -e .") from err

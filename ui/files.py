@@ -8,10 +8,9 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from nlos_lab.ui.errors import describe_error
+from nlos_lab.ui.session import background_priority
 from PySide6.QtCore import QObject, Signal
-
-from ui.errors import describe_error
-from ui.session import background_priority
 
 
 @dataclass

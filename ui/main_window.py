@@ -18,22 +18,22 @@ from pathlib import Path
 
 import numpy as np
 import pyqtgraph as pg
+from nlos_lab.ui.errors import ErrorReport, describe_error
+from nlos_lab.ui.faults import device_name, fault_sentence
+from nlos_lab.ui.files import FileLoader, LoadedReconstruction, LoadedScan
+from nlos_lab.ui.panels import Banner, DevicesPanel, EventLog, ProtocolPanel, RunPanel, unique_path
+from nlos_lab.ui.postscan import FinalReconstruction, FinishedReconstruction, ReconstructPanel
+from nlos_lab.ui.session import BenchSession, DeviceInfo, ScanInfo
+from nlos_lab.ui.settings import LAYOUT_VERSION, bytes_value, text_value
+from nlos_lab.ui.view3d import SurfaceView3D
+from nlos_lab.ui.views import CalibrationView, ReconView, StreakView, keep_axes_in_view
+from nlos_lab.ui.world_frame import column_points
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from nlos_lab.acquisition.events import EventKind, PauseCause, ScanState
 from nlos_lab.acquisition.protocols import Protocol, load_protocol
 from nlos_lab.errors import NlosLabError
 from nlos_lab.saturation import saturated_share
-from ui.errors import ErrorReport, describe_error
-from ui.faults import device_name, fault_sentence
-from ui.files import FileLoader, LoadedReconstruction, LoadedScan
-from ui.panels import Banner, DevicesPanel, EventLog, ProtocolPanel, RunPanel, unique_path
-from ui.postscan import FinalReconstruction, FinishedReconstruction, ReconstructPanel
-from ui.session import BenchSession, DeviceInfo, ScanInfo
-from ui.settings import LAYOUT_VERSION, bytes_value, text_value
-from ui.view3d import SurfaceView3D
-from ui.views import CalibrationView, ReconView, StreakView, keep_axes_in_view
-from ui.world_frame import column_points
 
 #: image formats the view export writes (by the file name's suffix)
 EXPORT_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -48,7 +48,7 @@ PREFERRED_SIZE = (1800, 1150)
 class MainWindow(QtWidgets.QMainWindow):
     def __init__(self, *, refresh_ms: int = 100, output_dir: Path | None = None,
                  settings: QtCore.QSettings | None = None):
-        """``settings``: where the layout and the last protocol and files are remembered (see ui.settings);
+        """``settings``: where the layout and the last protocol and files are remembered (see nlos_lab.ui.settings);
         None remembers nothing."""
         super().__init__()
         self.settings = settings
@@ -948,9 +948,9 @@ class MainWindow(QtWidgets.QMainWindow):
         return True
 
     def _figure_function(self):
-        """The figure writer of ``nlos_lab.io.figures``, when the installation has it."""
+        """The figure writer of ``nlos_lab.reconstruct.figures``, when the installation has it."""
         try:
-            from nlos_lab.io import figures
+            from nlos_lab.reconstruct import figures
         except ImportError:
             return None
         return getattr(figures, "write_figure", None)
@@ -963,7 +963,7 @@ class MainWindow(QtWidgets.QMainWindow):
             self.export_figure(path, overwrite=True)
 
     def export_figure(self, path, *, overwrite: bool = False) -> bool:
-        """Write the shown reconstruction as the publication figure of ``nlos-lab plot`` (nlos_lab.io.figures:
+        """Write the shown reconstruction as the publication figure of ``nlos-lab plot`` (nlos_lab.reconstruct.figures:
         world-frame mm, scale and colour bars; .png, .svg or .pdf); without that module, the reconstruction
         view's image."""
         write_figure = self._figure_function()

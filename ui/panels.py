@@ -1,7 +1,7 @@
 """The control panels: devices, protocol, run control, the event log and the message banner.
 
 Panels hold widgets and emit what the operator asked for; the main window wires them to the
-:class:`~ui.session.BenchSession`. None of them talks to a device.
+:class:`~nlos_lab.ui.session.BenchSession`. None of them talks to a device.
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ import math
 import re
 from pathlib import Path
 
+from nlos_lab.ui.errors import ErrorReport
+from nlos_lab.ui.session import SCENES, DeviceInfo, DeviceStatus
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from nlos_lab.acquisition.events import DeviceRole
 from nlos_lab.acquisition.protocols import PROTOCOLS_DIR, Protocol
-from ui.errors import ErrorReport
-from ui.session import SCENES, DeviceInfo, DeviceStatus
 
 LIGHT_COLOURS = {"off": "#9e9e9e", "ok": "#2e9d32", "warn": "#f0a000", "fault": "#d32f2f"}
 

@@ -17,11 +17,11 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from nlos_lab.ui.errors import describe_error
+from nlos_lab.ui.session import background_priority
 from PySide6 import QtCore, QtWidgets
 
 from nlos_lab.errors import NlosLabError
-from ui.errors import describe_error
-from ui.session import background_priority
 
 _PASS_SHARE = {"coarse pass": (0.0, 0.3), "fine pass": (0.3, 0.95)}
 _PROGRESS = re.compile(r"^(coarse pass|fine pass)\b.*?backprojected (\d+)/(\d+)")
@@ -63,7 +63,7 @@ def progress_share(message: str) -> float | None:
 
 def recon_path_for(scan_path: Path) -> Path:
     """``NAME-recon.h5`` beside the scan, or the next free ``NAME-recon-1.h5``…"""
-    from ui.panels import unique_path
+    from nlos_lab.ui.panels import unique_path
 
     return unique_path(scan_path.with_name(f"{scan_path.stem}-recon.h5"))
 

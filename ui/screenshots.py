@@ -1,7 +1,7 @@
 """Render the bench window during and after a simulated scan into PNG screenshots.
 
     Xvfb :99 -screen 0 1920x1200x24 &
-    DISPLAY=:99 .venv/bin/python -m ui.screenshots [--out docs/screenshots] [--protocol letters-depth]
+    DISPLAY=:99 .venv/bin/python -m nlos_lab.ui.screenshots [--out docs/screenshots] [--protocol letters-depth]
 
 Runs the protocol on the simulated rig (its [simulation] scene), injects one laser pointing shift so that
 the calibration history shows a rejected frame and its retake, grabs the window when about half the
@@ -39,7 +39,7 @@ def _spin(app, cond, timeout_s: float) -> bool:
 def main(argv=None) -> int:
     if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
         os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-    ap = argparse.ArgumentParser(prog="python -m ui.screenshots", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m nlos_lab.ui.screenshots", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshots"), help="folder for the PNG files")
     ap.add_argument("--protocol", default="letters-depth",
                     help="protocol to scan (default letters-depth: the letters I, T, I, 60 positions)")
@@ -57,10 +57,10 @@ def main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--sizes takes WIDTHxHEIGHT,…, got {args.sizes!r}")
+    from nlos_lab.ui.app import make_window
     from PySide6 import QtWidgets
 
     from nlos_lab.acquisition.protocols import load_protocol
-    from ui.app import make_window
 
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     args.out.mkdir(parents=True, exist_ok=True)

@@ -20,6 +20,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from nlos_lab.ui.errors import ErrorReport, describe_error
 from PySide6.QtCore import QObject, Signal
 
 from nlos_lab.acquisition.events import DeviceRole, EventKind, ScanEvent
@@ -27,7 +28,6 @@ from nlos_lab.acquisition.protocols import Protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanOutcome, ScanRunner, dry_run
 from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
-from ui.errors import ErrorReport, describe_error
 
 SCENES = tuple(_SCENE_FACTORIES)
 BACKGROUND_NICE = 10
@@ -224,8 +224,9 @@ class BenchSession(QObject):
             return False
 
         def work():
+            from nlos_lab.sim_devices.usb_bridge import ENV_VAR
+
             from nlos_lab.app.bench import open_bench
-            from sim_devices.usb_bridge import ENV_VAR
 
             as_toml = geometry_source.lower().endswith(".toml")
             bench = open_bench(galvo=galvo_port, camera=camera_address,

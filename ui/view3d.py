@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
+from nlos_lab.ui.views import MM, PLACEHOLDER_X_MM, PLACEHOLDER_Y_MM, world_axes
 from PySide6 import QtCore, QtGui, QtWidgets
-
-from ui.views import MM, PLACEHOLDER_X_MM, PLACEHOLDER_Y_MM, world_axes
 
 _GL_CHECKED: tuple[bool, str] | None = None
 

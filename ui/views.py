@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
+from nlos_lab.ui.world_frame import world_views
 from PySide6 import QtCore, QtGui, QtWidgets
 
 from nlos_lab.reconstruct.world_views import intensity_projections
-from ui.world_frame import world_views
 
 pg.setConfigOptions(antialias=False, background="w", foreground="k")
 
@@ -302,7 +302,7 @@ class ReconView(QtWidgets.QWidget):
     clipped to 0, relative to its maximum: the field's usual picture of a reconstruction; the default),
     the depth map (mm from the wall), the confidence's maximum along the depth, and the signed filtered
     heatmap's. Each has its colour bar; the choice stays while new data arrive. The fitted grid's
-    (u, v, w) frame is resampled (:mod:`ui.world_frame`; the intensity by
+    (u, v, w) frame is resampled (:mod:`nlos_lab.ui.world_frame`; the intensity by
     :func:`nlos_lab.reconstruct.world_views.intensity_projections`, as the figure's)."""
 
     #: name, title, colour map, colour bar label; the first is the default view

@@ -1,12 +1,14 @@
 """Scan protocols: TOML files that say what to scan, how to set the camera, and how to calibrate.
 
 A protocol is data, validated on load: every error names the key, the value and what is allowed.
-The schema is documented in docs/protocols.md; the shipped protocols are in ``protocols/``.
+The schema is documented in docs/protocols.md; the shipped protocols are in ``protocols/`` of the repository,
+installed as the package data of ``nlos_lab.protocol_files``.
 Units follow the key names: ``_m`` metres, ``_s`` seconds, ``_px`` camera pixels.
 """
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -20,7 +22,8 @@ from nlos_lab.geometry import DEFAULT_WALL_HEIGHT_M, DEFAULT_WALL_WIDTH_M, laser
 
 TIME_RANGES_S = DEFAULT_CAMERA_LIMITS["time_range_s"].choices
 """The time ranges a protocol may ask for when the camera it will run on is not known (the SC-1's), s."""
-PROTOCOLS_DIR = Path(__file__).resolve().parents[2] / "protocols"
+PROTOCOLS_DIR = Path(str(importlib.resources.files("nlos_lab.protocol_files")))
+"""The folder of the shipped protocols, wherever the package is installed (a checkout, a wheel)."""
 
 
 def _num(sec: str, key: str, value, lo=None, hi=None, integer=False, lo_open=False):

@@ -1,12 +1,13 @@
 """Open a bench: the one place that decides which galvo, which camera and which geometry a scan runs on.
 
 Every face of the project opens its bench here: ``nlos-lab scan`` and ``nlos-lab demo``, the scripting API
-(:func:`nlos_lab.scripting.open_bench`) and the GUI's connect buttons. Three kinds of bench:
+(:func:`nlos_lab.app.scripting.open_bench`) and the GUI's connect buttons. Three kinds of bench:
 
-* simulated (``sim=True``): :class:`sim_devices.gd2.SimGD2` on a pseudo-terminal (or TCP) and the simulated
-  SC-1 on a pyusb backend, both rendered by :class:`sim_devices.rig.Rig` and driven by the REAL drivers
-  (``drivers.gd2.GD2Galvo`` over pyserial, ``drivers.sc1.SC1Camera`` over pyusb); with ``resume`` exactly
-  the rig a partial scan file was started on (its recorded scene, seed, pixels, time rows and noise);
+* simulated (``sim=True``): :class:`nlos_lab.sim_devices.gd2.SimGD2` on a pseudo-terminal (or TCP) and the simulated
+  SC-1 on a pyusb backend, both rendered by :class:`nlos_lab.sim_devices.rig.Rig` and driven by the REAL
+  drivers (``nlos_lab.drivers.gd2.GD2Galvo`` over pyserial, ``nlos_lab.drivers.sc1.SC1Camera`` over pyusb); with
+  ``resume`` exactly the rig a partial scan file was started on (its recorded scene, seed, pixels, time rows
+  and noise);
 * real, by ports: ``galvo`` (a pyserial port or URL) and ``camera`` ("VID:PID[:SERIAL]" or
   ``remoteex://HOST[:PORT]``), the camera reached over the simulated-USB bridge when ``camera_sim``
   (or ``$NLOS_SC1_SIM``) names one;
@@ -30,21 +31,21 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.cameras import camera_from_address
-from drivers.gd2 import GD2Galvo
-from drivers.sc1 import SC1Camera
 from nlos_lab.acquisition.sequencer import Bench, ResumeInfo, read_resume_info
 from nlos_lab.cli_checks import MAX_SEED
+from nlos_lab.drivers.cameras import camera_from_address
+from nlos_lab.drivers.gd2 import GD2Galvo
+from nlos_lab.drivers.sc1 import SC1Camera
 from nlos_lab.errors import InvalidParameterError, ProtocolFileError, ScanFileError
 from nlos_lab.geometry import Setup
 from nlos_lab.io.benchfile import BenchDescription, load_bench_description
 from nlos_lab.noise import NoiseModel
 from nlos_lab.scan import CalibrationSpot, GroundTruth
 from nlos_lab.scenes import Scene, make_scene
-from sim_devices.gd2 import SimGD2
-from sim_devices.rig import Rig
-from sim_devices.serve import start_galvo_servers
-from sim_devices.usb_bridge import backend_from_env
+from nlos_lab.sim_devices.gd2 import SimGD2
+from nlos_lab.sim_devices.rig import Rig
+from nlos_lab.sim_devices.serve import start_galvo_servers
+from nlos_lab.sim_devices.usb_bridge import backend_from_env
 
 
 @dataclass

@@ -104,7 +104,7 @@ def _check_simulation_fits(n_positions: int) -> None:
 # --- gui (Qt is loaded only when the command runs) -------------------------------------------------------
 
 def _add_gui(sub) -> None:
-    from ui.cli import add_arguments
+    from nlos_lab.ui.cli import add_arguments
 
     p = sub.add_parser("gui", help="the bench window: devices, protocol, live streak image and reconstruction",
                        description="Open the bench window (PySide6 + pyqtgraph); with --sim it connects to the "
@@ -114,7 +114,7 @@ def _add_gui(sub) -> None:
 
 
 def _run_gui(args) -> int:
-    from ui.cli import run
+    from nlos_lab.ui.cli import run
 
     return run(args)
 

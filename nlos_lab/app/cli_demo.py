@@ -45,10 +45,10 @@ def run(args) -> int:
     from nlos_lab.app import logs
     from nlos_lab.app.bench import open_bench
     from nlos_lab.app.cli_scan import RunnerStopper, file_state, stop_on_signals
-    from nlos_lab.io.figures import write_figure
     from nlos_lab.io.scanfile import read_scan
     from nlos_lab.progress import ProgressBar
     from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
+    from nlos_lab.reconstruct.figures import write_figure
     from nlos_lab.reconstruct.kernels.selection import selected_kernel
     from nlos_lab.reconstruct.live import LiveReconstruction
     from nlos_lab.reconstruct.ply import write_ply

@@ -1,7 +1,7 @@
 """``nlos-lab devices probe`` and ``nlos-lab sim-devices``: reach devices by name from the command line.
 
-The probe talks to one device at a time through ``drivers.probe`` / ``drivers.probe_camera`` (it needs no
-bench geometry, so it opens no bench), reaching the camera as a scan would (:func:`nlos_lab.app.bench
+The probe talks to one device at a time through ``nlos_lab.drivers.probe`` / ``nlos_lab.drivers.probe_camera``
+(it needs no bench geometry, so it opens no bench), reaching the camera as a scan would (:func:`nlos_lab.app.bench
 .camera_bridge`); the drivers and simulators are imported inside the commands, so that building the
 command line does not load them.
 """
@@ -29,7 +29,7 @@ def register(sub) -> None:
     probe.set_defaults(func=_run_probe)
     sim = sub.add_parser("sim-devices", help="run the simulated rig (GD-2 on a pty and TCP, SC-1 on a TCP bridge) "
                                              "until Ctrl-C")
-    from sim_devices import run_rig
+    from nlos_lab.sim_devices import run_rig
 
     run_rig.add_arguments(sim)
     sim.set_defaults(func=run_rig.run)
@@ -39,13 +39,13 @@ def _run_probe(args) -> int:
     if not args.galvo and not args.camera:
         raise NlosLabError("devices probe needs --galvo PORT_OR_URL and/or --camera VID:PID[:SERIAL]")
     if args.galvo:
-        from drivers.probe import probe_galvo
+        from nlos_lab.drivers.probe import probe_galvo
 
         for line in probe_galvo(args.galvo):
             print(line)
     if args.camera:
-        from drivers.probe_camera import probe_camera
         from nlos_lab.app.bench import camera_bridge
+        from nlos_lab.drivers.probe_camera import probe_camera
 
         backend = camera_bridge(args.camera_sim)      # the same transport choice as a scan's
         try:

@@ -4,7 +4,7 @@ RECON may also be a capture (a scan file, a y-tal capture, a MATLAB capture of t
 then reconstructed with the defaults of ``nlos-lab reconstruct`` (preset balanced, method auto) in memory,
 nothing but the figure is written, and the figure's title says so.
 
-The figure (``nlos_lab.io.figures``) shows the depth map and maximum projections of the confidence volume in
+The figure (``nlos_lab.reconstruct.figures``) shows the depth map and maximum projections of the confidence volume in
 world-frame millimetres, with colour bars and a title naming the scan, method, preset and voxel size.
 """
 
@@ -37,7 +37,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from nlos_lab.io.figures import figure_format, figure_path_for, write_figure
+    from nlos_lab.reconstruct.figures import figure_format, figure_path_for, write_figure
 
     out = args.out if args.out is not None else figure_path_for(args.recon)
     figure_format(out)                       # a bad extension is refused before the file is read

@@ -108,7 +108,7 @@ def _camera_limits(args):
     protocol is checked against that camera before anything moves."""
     if args.sim or not args.camera:
         return None
-    from drivers.cameras import camera_limits_for_address
+    from nlos_lab.drivers.cameras import camera_limits_for_address
 
     return camera_limits_for_address(args.camera)
 

@@ -1,8 +1,8 @@
 """Logging set-up of the command line: ``--verbose``, ``--log FILE`` and the log a scan writes beside its file.
 
 Every module that has something to say logs to ``logging.getLogger(__name__)``, so the loggers form one tree
-per layer (``nlos_lab.*`` for the core and the composition root, ``drivers.*`` for the real drivers,
-``sim_devices.*`` for the simulated rig). Handlers are attached here, to the top logger of each layer, and
+with a branch per layer (``nlos_lab.drivers.*`` for the real drivers, ``nlos_lab.sim_devices.*`` for the
+simulated rig, the rest for the core and the composition root). Handlers are attached here, to the top logger, and
 nowhere else: a library user (a script, the GUI) who configures nothing gets Python's default (warnings to
 stderr), and the core stays free of any set-up. See docs/logging.md.
 
@@ -20,8 +20,9 @@ import logging
 import sys
 from pathlib import Path
 
-LAYERS = ("nlos_lab", "drivers", "sim_devices")
-"""The top loggers of the layers: every handler of this module is attached to each of them."""
+LAYERS = ("nlos_lab",)
+"""The top loggers: every handler of this module is attached to each of them (the drivers and the simulated
+devices log under ``nlos_lab.drivers`` and ``nlos_lab.sim_devices``, so the package's logger holds them all)."""
 
 FORMAT = "%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s [%(threadName)s]: %(message)s"
 DATE_FORMAT = "%Y-%m-%d %H:%M:%S"

@@ -1,6 +1,6 @@
 """The scripting API: open a bench (simulated or real), run a protocol, get the scan and its events.
 
-    from nlos_lab.scripting import open_bench, run_protocol
+    from nlos_lab.app.scripting import open_bench, run_protocol
 
     with open_bench(sim=True, scene="letters-iti", seed=1) as bench:
         result = run_protocol("preview", bench, out="preview.h5", on_event=print)
@@ -10,8 +10,7 @@ Events and outcomes carry enums (:mod:`nlos_lab.acquisition.events`; this module
 ``ScanState``, and for a listener ``ScanEvent.device`` (``DeviceRole``), ``.reason`` (``RejectReason``) and
 ``.cause`` (``PauseCause``); each equals its old string (``ev.kind == "accepted"`` still holds).
 
-Benches are opened by :mod:`nlos_lab.app.bench` (the same path as the command line and the GUI);
-``nlos_lab.scripting`` re-exports this module.
+Benches are opened by :mod:`nlos_lab.app.bench` (the same path as the command line and the GUI).
 """
 
 from __future__ import annotations

@@ -22,7 +22,6 @@ from nlos_lab.io.ytal import capture_format, read_ytal
 from nlos_lab.scan import Scan
 
 __all__ = ["load_capture"]
-"""What the old path ``nlos_lab.ytal`` re-exports; :func:`add_direct_cut_argument` is new and lives here only."""
 
 
 def load_capture(path, *, swmr: bool = False, direct_cut="auto") -> Scan:

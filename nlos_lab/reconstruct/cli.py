@@ -3,7 +3,7 @@
 The lead's ``nlos_lab/cli.py`` adds the sub-command with :func:`add_arguments` and calls :func:`run`.
 Besides the reconstruction file, the surface points are written as ASCII PLY next to it
 (``recon.h5`` → ``recon.ply``), and with ``--figure`` the figure of ``nlos-lab plot`` (``recon.png``,
-``nlos_lab.io.figures``). Progress goes to stderr, the summary to stdout; bad input exits with
+``nlos_lab.reconstruct.figures``). Progress goes to stderr, the summary to stdout; bad input exits with
 status 2 and one line on stderr, a failed reconstruction with status 1.
 """
 
@@ -226,7 +226,7 @@ def run(args, *, scan=None) -> int:
         print(f"warning: {unresolved}", file=sys.stderr, flush=True)
     print(f"  wrote {args.out} and {ply_path}")
     if figure_path is not None:
-        from nlos_lab.io.figures import write_figure
+        from nlos_lab.reconstruct.figures import write_figure
         try:
             write_figure(recon, figure_path, overwrite=True, recon_name=os.path.basename(args.out))
         except NlosLabError as err:
@@ -286,5 +286,5 @@ def _figure_path(args):
     """Where ``--figure`` draws: beside the reconstruction file, with .png; None without ``--figure``."""
     if not getattr(args, "figure", False):
         return None
-    from nlos_lab.io.figures import figure_path_for
+    from nlos_lab.reconstruct.figures import figure_path_for
     return figure_path_for(args.out)

@@ -1,3 +1,0 @@
-"""The former path of :mod:`nlos_lab.io.scanfile`, kept for scripts that import it; it only re-exports."""
-
-from nlos_lab.io.scanfile import *  # noqa: F401,F403

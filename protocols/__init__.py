@@ -1,0 +1,1 @@
+"""The shipped scan protocols (``*.toml``): installed as package data, found with importlib.resources."""
