@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _report import machine_line, markdown_table, update_section  # noqa: E402
 
+from nlos_lab.app import cli_reconstruct as reconstruct_cli  # noqa: E402
 from nlos_lab.forward import render_paired  # noqa: E402
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow  # noqa: E402
-from nlos_lab.reconstruct import cli as reconstruct_cli  # noqa: E402
 from nlos_lab.reconstruct.recfile import read_reconstruction  # noqa: E402
 from nlos_lab.scenes import plane  # noqa: E402
 

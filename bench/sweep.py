@@ -170,8 +170,8 @@ def main(argv=None) -> int:
         f"ways: {'yes' if same else 'NO'}.",
         "",
         "Where the time goes. *Σ reconstruction*: the pipeline's own `total_s` summed over the tasks; "
-        "*task overhead*: the rest of each task (reading the scan for the memory check and again inside "
-        "reconstruct, writing and reading back the result, the accuracy), summed; *dispatch*: wall time not "
+        "*task overhead*: the rest of each task (reading the scan once, for the memory check and the "
+        "reconstruction, writing and reading back the result, the accuracy), summed; *dispatch*: wall time not "
         f"covered by tasks (for the cluster: wall − Σ task / {slots} workers: sending tasks, the scheduler, "
         "collecting results, a worker idle at the end); *Σ task CPU*: processor time of the task's process "
         "(all its threads; on the cluster it includes the worker's own Dask threads: event loop, heartbeats, "

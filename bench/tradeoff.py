@@ -11,8 +11,8 @@ it measures the reconstruction time (median of ``--repeats`` runs) and the accur
 * outlier fraction: surface points more than 1 cm from the true surface.
 
 Every reconstruction runs through the batch path of ``nlos-lab sweep`` (``nlos_lab.reconstruct.sweep``: the task list,
-each task the ``nlos-lab reconstruct`` command with that setting, the summary rows), so the published table
-comes from the same code as a user's sweep: one after another in this process by default (undisturbed
+each task the job ``nlos-lab reconstruct`` runs with that setting, the summary rows), so the published table comes
+from the same code as a user's sweep: one after another in this process by default (undisturbed
 times), or on a Dask cluster with ``--scheduler ADDRESS`` / ``--local-cluster``. ``--methods bp,phasor``
 adds the methods as an axis (rows of other methods name it after the setting).
 
@@ -27,7 +27,6 @@ spread subsets. ``--smoke`` runs the same grid on tiny scans and prints the tabl
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import statistics
 import sys
@@ -46,6 +45,7 @@ from nlos_lab.io.scanfile import write_scan  # noqa: E402
 from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint  # noqa: E402
 from nlos_lab.reconstruct.recfile import read_reconstruction  # noqa: E402
 from nlos_lab.reconstruct.sweep import make_tasks, run_sequential  # noqa: E402
+from nlos_lab.reconstruct.tradeoff import draw_tradeoff  # noqa: E402
 from nlos_lab.scan import Scan  # noqa: E402
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene  # noqa: E402
 from nlos_lab.simulate import simulate_scan  # noqa: E402
@@ -114,71 +114,14 @@ HEADER = ["run", "scene", "setting", "fine grid", "total s", "backproj. s", "G u
 
 
 def plot(series: dict, path: Path) -> None:
-    """Time (log) against Chamfer distance for each sweep, drawn with Qt offscreen into a PNG."""
-    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-    from PySide6.QtCore import QPointF, QRectF, Qt
-    from PySide6.QtGui import QColor, QFont, QGuiApplication, QImage, QPainter, QPen
-
-    app = QGuiApplication.instance() or QGuiApplication([])
-    w, h, left, right, top, bottom = 960, 560, 80, 250, 40, 60
-    img = QImage(w, h, QImage.Format.Format_RGB32)
-    img.fill(QColor("white"))
-    p = QPainter(img)
-    p.setRenderHint(QPainter.RenderHint.Antialiasing)
-    p.setFont(QFont("Sans", 10))
-    pts = [(t, c) for s in series.values() for t, c, _ in s if np.isfinite(c) and t > 0]
-    t_lo, t_hi = min(t for t, _ in pts) / 1.5, max(t for t, _ in pts) * 1.5
-    c_hi = max(c for _, c in pts) * 1.15
-
-    def xy(t, c):
-        x = left + (np.log10(t) - np.log10(t_lo)) / (np.log10(t_hi) - np.log10(t_lo)) * (w - left - right)
-        y = h - bottom - c / c_hi * (h - top - bottom)
-        return QPointF(float(x), float(y))
-
-    p.setPen(QPen(QColor("black"), 1))
-    p.drawRect(QRectF(left, top, w - left - right, h - top - bottom))
-    for dec in range(int(np.floor(np.log10(t_lo))), int(np.ceil(np.log10(t_hi))) + 1):
-        for m in (1, 2, 5):
-            t = m * 10.0**dec
-            if t_lo <= t <= t_hi:
-                pt = xy(t, 0)
-                p.drawLine(pt, QPointF(pt.x(), pt.y() + 5))
-                p.drawText(QRectF(pt.x() - 30, pt.y() + 6, 60, 16), Qt.AlignmentFlag.AlignCenter, f"{t:g}")
-    for k in range(6):
-        c = c_hi * k / 5
-        pt = xy(t_lo, c)
-        p.drawLine(QPointF(pt.x() - 5, pt.y()), pt)
-        p.drawText(QRectF(pt.x() - 60, pt.y() - 8, 52, 16), Qt.AlignmentFlag.AlignRight, f"{c:.1f}")
-    p.drawText(QRectF(left, h - 28, w - left - right, 20), Qt.AlignmentFlag.AlignCenter,
-               "reconstruction time, s (median, log scale)")
-    p.save()
-    p.translate(18, h / 2)
-    p.rotate(-90)
-    p.drawText(QRectF(-150, -10, 300, 20), Qt.AlignmentFlag.AlignCenter, "Chamfer distance to the truth, mm")
-    p.restore()
-    p.drawText(QRectF(left, 8, w - left - right, 24), Qt.AlignmentFlag.AlignCenter,
-               "nlos-lab reconstruction, letters-iti (60 × 672 × 512): speed vs accuracy, 2-core machine")
-    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
-    for n, (name, s) in enumerate(series.items()):
-        col = QColor(colours[n % len(colours)])
-        p.setPen(QPen(col, 2))
-        good = [(t, c, lab) for t, c, lab in s if np.isfinite(c) and t > 0]
-        for (t0, c0, _), (t1, c1, _) in zip(good, good[1:], strict=False):
-            p.drawLine(xy(t0, c0), xy(t1, c1))
-        for t, c, lab in good:
-            pt = xy(t, c)
-            p.setBrush(col)
-            p.drawEllipse(pt, 4, 4)
-            p.drawText(QPointF(pt.x() + 6, pt.y() - 6), lab)
-        ly = top + 10 + 22 * n
-        p.drawLine(QPointF(w - right + 15, ly), QPointF(w - right + 40, ly))
-        p.setPen(QPen(QColor("black"), 1))
-        p.drawText(QPointF(w - right + 46, ly + 4), name)
-    p.end()
+    """Time (log) against Chamfer distance for each sweep, one joined curve per sweep (the sweep's own
+    trade-off plot function, nlos_lab.reconstruct.tradeoff)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not img.save(str(path), "PNG"):
-        raise OSError(f"could not write {path}")
-    del app
+    if draw_tradeoff(series, path, lines=True, x_label="reconstruction time, s (median, log scale)",
+                     y_label="Chamfer distance to the truth, mm",
+                     title="nlos-lab reconstruction, letters-iti (60 × 672 × 512): speed vs accuracy, "
+                           "2-core machine") is None:
+        raise SystemExit("no setting has a Chamfer distance to plot")
 
 
 METHOD_SEP = ", method "          # "fast, method phasor": a row of a method other than bp
@@ -284,7 +227,7 @@ def main(argv=None) -> int:
         "",
         "Scans simulated at the paper's size (60 positions × 672 pixels × 512 bins of 2 ps, noise, jitter, "
         "power drift, calibration spot) and written to scan files; every row is a task of the `nlos-lab "
-        "sweep` path (`nlos_lab.reconstruct.sweep`: the `nlos-lab reconstruct` command with that setting), "
+        "sweep` path (`nlos_lab.reconstruct.sweep`: the job `nlos-lab reconstruct` runs with that setting), "
         "run one after another in one process. *preset* rows run the whole pipeline (coarse pass → fine grid → "
         "filter → confidence → surfaces); *sweep* rows run the fine pass alone (`--box`) on the world-aligned "
         "box around the grid the balanced preset's coarse pass set up for `letters-iti` (larger than that "
@@ -362,7 +305,8 @@ def measure_grid(args, work: Path, execute, n_pos: int, n_pix: int) -> list[list
         m = add("preset", scene_name, first["preset"], first, runs, table)
         if m is not None and scene_name == "letters-iti" and first["preset"] == "balanced" and letters_box is None:
             corners = read_reconstruction(m["out"]).grid.corners()
-            letters_box = [f"{v:.6f}" for k in range(3) for v in (corners[:, k].min(), corners[:, k].max())]
+            # rounded to the µm, as the table prints it
+            letters_box = [round(float(v), 6) for k in range(3) for v in (corners[:, k].min(), corners[:, k].max())]
     if letters_box is None:
         raise SystemExit("the balanced preset found no grid on letters-iti; the sweeps need its box")
     letters = scan_paths["letters-iti"]

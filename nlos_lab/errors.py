@@ -68,6 +68,10 @@ class MemoryBudgetError(ReconstructionError):
     """A reconstruction would need more memory than is available."""
 
 
+class ReconstructionCancelled(ReconstructionError):
+    """A reconstruction job was asked to stop before it finished; it wrote nothing."""
+
+
 class ProtocolFileError(InvalidParameterError):
     """A scan protocol file is invalid (unknown key, wrong type, out-of-range value)."""
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from nlos_lab.io.scanfile import read_scan, write_scan
-from nlos_lab.reconstruct import VoxelGrid, preset, reconstruct, write_reconstruction
+from nlos_lab.reconstruct import VoxelGrid, preset, read_reconstruction, reconstruct, write_reconstruction
+from nlos_lab.reconstruct.world_views import column_points, depth_image
 from nlos_lab.scenes import LETTERS_DEPTH_M, LETTERS_X_M, make_scene
 from nlos_lab.simulate import simulate_scan
 
@@ -44,7 +45,7 @@ def test_a_reconstruction_of_the_letters_is_shown_as_seen_from_the_wall(qtbot, w
     u, v = recon.grid.axes[0], recon.grid.axes[1]
     assert u[0] < -0.5 and v[1] < -0.5          # the case that drew mirrored: grid turned by 180°
     assert window.open_file(path, "reconstruction")
-    qtbot.waitUntil(lambda: window.recon.renders > 0 and window.recon.world is not None, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: window.recon.renders > 0 and window.recon.images is not None, timeout=WAIT_MS)
     depth_mm = window.recon.items["depth"].image
     nx, ny = depth_mm.shape
     # where each pixel lies on the plot's axes (mm), read back from the drawn image item
@@ -132,20 +133,22 @@ def test_the_final_reconstruction_runs_off_the_gui_thread_and_its_result_appears
     assert done.out_path == letters_scan.with_name("letters-recon.h5") or done.out_path.name.startswith(
         "letters-recon")
     assert done.out_path.is_file() and done.preset == "fast" and done.method == "bp"
+    # as the command line writes it: the surface points beside the file, the file saying the scan was whole
+    assert done.ply_path == done.out_path.with_suffix(".ply") and done.ply_path.is_file()
     assert window.banner.title_is("Reconstruction complete") and window.post_panel.progress.value() == 100
     # the result is what the views show, in the world frame
     qtbot.waitUntil(lambda: done.out_path.name in window.recon.summary.text(), timeout=WAIT_MS)
-    np.testing.assert_allclose(window.recon.items["depth"].image, window.recon.world.depth_m * 1e3, equal_nan=True)
-    assert window.recon.world.points_m.shape[0] > 10
-    from nlos_lab.reconstruct import read_reconstruction
-
-    assert read_reconstruction(done.out_path).parameters["preset"] == "fast"
+    expected_mm = depth_image(done.recon.depth_map, done.recon.grid).data.T * 1e3
+    np.testing.assert_allclose(window.recon.items["depth"].image, expected_mm, equal_nan=True)
+    assert np.count_nonzero(np.isfinite(done.recon.depth_map)) > 10 and np.isfinite(expected_mm).any()
+    params = read_reconstruction(done.out_path).parameters
+    assert params["preset"] == "fast" and params["partial_scan"] is False and params["positions_total"] == 30
 
 
 def test_a_final_reconstruction_can_be_cancelled_and_writes_nothing(qtbot, window, letters_scan, tmp_path):
     scan = tmp_path / "copy.h5"
     scan.write_bytes(letters_scan.read_bytes())
-    window._set_post_source(scan)
+    window.postscan.set_source(scan)
     cancelled = []
     window.final.cancelled.connect(cancelled.append)
     window.post_panel.preset.setCurrentText("balanced")
@@ -153,7 +156,8 @@ def test_a_final_reconstruction_can_be_cancelled_and_writes_nothing(qtbot, windo
     window.post_panel.cancel_btn.click()
     qtbot.waitUntil(lambda: bool(cancelled), timeout=WAIT_MS)
     assert "cancelled" in cancelled[0] and window.final_result is None
-    assert not list(tmp_path.glob("copy-recon*.h5"))
+    # no reconstruction file, no PLY, no temporary name of either
+    assert not list(tmp_path.glob("copy-recon*")) and not list(tmp_path.glob(".copy-recon*"))
     qtbot.waitUntil(window.post_panel.run_btn.isEnabled, timeout=WAIT_MS)
 
 
@@ -204,15 +208,31 @@ def test_the_share_of_saturated_bins_is_shown_per_position(qtbot, window, tmp_pa
     assert window.calibration.saturation == pytest.approx({0: 0.0, 1: 40 / images[1].size, 2: 0.0})
 
 
+def test_the_window_draws_the_depth_image_of_the_figure(qtbot, window, letters_recon, tmp_path):
+    """One picture of one reconstruction file: the depth image the window shows is, pixel for pixel, the one
+    ``nlos-lab plot`` draws as its panel (a) (the same depths in mm, NaN where no column has a surface, on the
+    same world x-y extent), on the grid turned by 180° where a view of its own would have differed."""
+    from nlos_lab.reconstruct.figures import reconstruction_figure
+
+    path, _ = letters_recon
+    assert window.open_file(path, "reconstruction")
+    qtbot.waitUntil(lambda: window.recon.renders > 0 and path.name in window.recon.summary.text(), timeout=WAIT_MS)
+    drawn = reconstruction_figure(read_reconstruction(path)).axes[0].images[0]     # panel (a): the depth map
+    figure_mm = np.ma.filled(drawn.get_array(), np.nan)
+    shown_mm = window.recon.items["depth"].image.T               # pyqtgraph holds it as [x, y]
+    assert np.isnan(figure_mm).any() and np.isfinite(figure_mm).sum() >= 50
+    assert np.array_equal(shown_mm, figure_mm, equal_nan=True)
+    item = window.recon.items["depth"]
+    rect = item.mapRectToParent(item.boundingRect())              # where the image lies on the plot's axes (mm)
+    assert (rect.left(), rect.right(), rect.top(), rect.bottom()) == pytest.approx(drawn.get_extent(), abs=1e-6)
+
+
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
-def test_world_frame_images_put_each_voxel_where_it_is_in_the_world(tilt_deg):
+def test_the_window_draws_each_voxel_where_it_is_in_the_world(qtbot, window, tilt_deg):
     """A grid turned by 180° about the wall normal (u = −x, v = −y), optionally with w tilted by ``tilt_deg``
-    towards x: one bright voxel must appear in the max projection at its own world (x, y), and a column's
-    surface point at the (x, y) where that column is ``depth`` from the wall, valued by that depth."""
-    from nlos_lab.ui.world_frame import column_points, world_views
-
-    from nlos_lab.reconstruct.grid import VoxelGrid
-
+    towards x: one bright voxel must appear in the window's filtered and confidence views at its own world
+    (x, y), and a column's surface point at the (x, y) where that column is ``depth`` from the wall, drawn in
+    the depth view valued by that depth."""
     t = np.radians(tilt_deg)
     w = np.array([np.sin(t), 0.0, np.cos(t)])
     u = np.array([-np.cos(t), 0.0, np.sin(t)])          # orthonormal, u·x < 0
@@ -224,17 +244,24 @@ def test_world_frame_images_put_each_voxel_where_it_is_in_the_world(tilt_deg):
     vol[5, 9, 7] = 1.0
     depth_map = np.full(grid.shape[:2], np.nan)
     depth_map[12, 3] = 0.215
-    views = world_views(grid, vol, vol, depth_map)
-    r = views.raster
-    bright = grid.voxel_to_world([5, 9, 7])
-    i, j = np.unravel_index(np.nanargmax(views.filtered_max), r.shape)
-    assert abs(r.x_m[i] - bright[0]) <= r.pixel_m and abs(r.y_m[j] - bright[1]) <= r.pixel_m
-    (surface,), _ = column_points(grid, depth_map)
+    view = window.recon
+    view.show_volume(grid, vol, vol, depth_map, "one voxel")
+    assert view.render()
+    bright = grid.voxel_to_world([5, 9, 7]) * 1e3
+    for name in ("filtered", "confidence"):
+        image = view.items[name].image
+        pixel_mm = view.images[name].pitch_m * 1e3
+        i, j = np.unravel_index(np.nanargmax(image), image.shape)
+        x, y = view.plotted_point(name, i, j)
+        assert abs(x - bright[0]) <= pixel_mm and abs(y - bright[1]) <= pixel_mm, name
+    (surface,), _ = column_points(depth_map, grid)
     assert surface[2] == pytest.approx(0.215)
     # the surface point lies on its column's line
     idx = grid.world_to_voxel(surface)
     assert idx[0] == pytest.approx(12) and idx[1] == pytest.approx(3)
-    seen = np.argwhere(np.isfinite(views.depth_m))
-    assert len(seen) >= 1 and np.allclose(views.depth_m[np.isfinite(views.depth_m)], 0.215)
-    centre = np.array([r.x_m[seen[:, 0]].mean(), r.y_m[seen[:, 1]].mean()])
-    assert np.all(np.abs(centre - surface[:2]) <= r.pixel_m)
+    depth_mm = view.items["depth"].image
+    seen = np.argwhere(np.isfinite(depth_mm))
+    assert len(seen) >= 1 and np.allclose(depth_mm[np.isfinite(depth_mm)], 215.0)
+    centre = np.mean([view.plotted_point("depth", i, j) for i, j in seen], axis=0)
+    pixel_mm = view.images["depth"].pitch_m * 1e3
+    assert np.all(np.abs(centre - surface[:2] * 1e3) <= pixel_mm)

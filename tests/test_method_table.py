@@ -28,7 +28,7 @@ class Toy(Method):
     title = "toy method"
     summary = "one bright voxel at the grid centre (a test of the table)"
 
-    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, progress=None):
+    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, note):
         vol = np.zeros(grid.shape)
         vol[tuple(n // 2 for n in grid.shape)] = 1.0
         return vol, 0
@@ -52,13 +52,13 @@ def test_a_registered_method_is_offered_by_reconstruct_help(toy, capsys):
 
 def test_a_registered_method_is_a_sweep_setting(toy, tmp_path):
     from nlos_lab.errors import InvalidParameterError
-    from nlos_lab.reconstruct.sweep import check_tasks, make_tasks
+    from nlos_lab.reconstruct.sweep import make_tasks
 
-    tasks = make_tasks([tmp_path / "a.h5"], tmp_path / "out", methods="toy,bp")
-    check_tasks(tasks)                  # accepted as reconstruct --method would accept it
+    tasks = make_tasks([tmp_path / "a.h5"], tmp_path / "out", methods="toy,bp")   # accepted as --method toy
     assert [t.setting.method for t in tasks] == ["toy", "bp"]
+    assert [t.params.method for t in tasks] == ["toy", "bp"]
     with pytest.raises(InvalidParameterError, match="sonar"):
-        check_tasks(make_tasks([tmp_path / "a.h5"], tmp_path / "out", methods="sonar"))
+        make_tasks([tmp_path / "a.h5"], tmp_path / "out", methods="sonar")
 
 
 def test_a_registered_method_is_in_the_window_menu(toy, qtbot):

@@ -6,11 +6,11 @@ import h5py
 import numpy as np
 import pytest
 
+from nlos_lab.app.cli_reconstruct import parse_args, run
 from nlos_lab.errors import FormatError, MalformedItemError, MissingItemError, NotHDF5Error
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import write_scan
 from nlos_lab.reconstruct import ReconParams, read_reconstruction, reconstruct, write_reconstruction
-from nlos_lab.reconstruct.cli import parse_args, run
 from nlos_lab.reconstruct.kernels.selection import selected_kernel
 from nlos_lab.reconstruct.ply import read_ply, write_ply
 from nlos_lab.reconstruct.testing.synthetic import point_scan
@@ -126,11 +126,12 @@ def test_cli_coarse_to_fine_without_box(scan_path, tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, message", [
     (["--preset", "ultra"], "unknown preset 'ultra'"),
-    (["--voxel-size", "-0.002"], "--voxel-size must be a positive length"),
+    (["--voxel-size", "-0.002"], "voxel_size_m must be a positive number of metres (--voxel-size), got -0.002"),
     (["--voxel-size", "abc"], "--voxel-size must be a number"),
-    (["--downsample", "0"], "--downsample must be an integer >= 1"),
+    (["--downsample", "0"], "pixel_factor must be a positive integer (--downsample), got 0"),
+    (["--downsample", "1.5"], "pixel_factor must be a positive integer (--downsample), got 1.5"),
     (["--box", "-0.02", "0.02", "-0.02", "0.02", "1.5", "1.6"], "outside the time window's reach"),
-    (["--box", "0.02", "-0.02", "-0.02", "0.02", "0.23", "0.27"], "--box is empty along X"),
+    (["--box", "0.02", "-0.02", "-0.02", "0.02", "0.23", "0.27"], "box is empty along X (--box)"),
 ])
 def test_cli_bad_input_one_line(scan_path, tmp_path, capsys, extra, message):
     code = run(parse_args([str(scan_path), "--out", str(tmp_path / "x.h5"), *extra]))

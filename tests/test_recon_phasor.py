@@ -4,10 +4,10 @@ linearity (incremental = batch), the refusal of unsampled wavelengths, and a pat
 import numpy as np
 import pytest
 
+from nlos_lab.app import cli_reconstruct as reconstruct_cli
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import C_M_PER_S, default_setup, fit_time_window
 from nlos_lab.reconstruct import ReconParams, methods, preset, reconstruct
-from nlos_lab.reconstruct import cli as reconstruct_cli
 from nlos_lab.reconstruct.grid import VoxelGrid
 from nlos_lab.reconstruct.phasor import PhasorBackprojector, PhasorPulse, filter_transients, phasor_pulse
 from nlos_lab.reconstruct.testing.reference import reference_backprojection
@@ -133,7 +133,7 @@ def test_bad_method_on_the_command_line_exits_2(tmp_path, capsys):
     args = reconstruct_cli.parse_args([str(tmp_path / "none.h5"), "--out", str(tmp_path / "r.h5"),
                                        "--method", "sonar"])
     assert reconstruct_cli.run(args) == 2
-    assert f"--method must be one of {', '.join(methods.choices())}, got 'sonar'" in capsys.readouterr().err
+    assert f"unknown method 'sonar'; choose one of {', '.join(methods.choices())}" in capsys.readouterr().err
 
 
 def test_preset_balanced_phasor_on_a_paired_capture():

@@ -23,6 +23,7 @@ from nlos_lab.app.cli import main
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import write_scan
+from nlos_lab.reconstruct.params import preset
 from nlos_lab.reconstruct.sweep import make_tasks, read_rows, scan_names, split_values
 from nlos_lab.reconstruct.testing.synthetic import point_scan
 
@@ -93,9 +94,11 @@ def test_task_list_is_every_scan_with_every_setting(tmp_path):
     assert {Path(t.out).name for t in tasks if t.scan.endswith("x.h5")} == {
         "x__fast_mbp_v0.004.h5", "x__fast_mbp_v0.006.h5", "x__balanced_mbp_v0.004.h5", "x__balanced_mbp_v0.006.h5"}
     t = tasks[0]
-    assert t.argv() == [os.path.abspath("a/x.h5"), "--out", t.out, "--preset", "fast", "--method", "bp",
-                        "--voxel-size", "0.004"]
+    # the parameters reconstruct makes from the same options: the preset with the swept values in it
+    assert t.scan == os.path.abspath("a/x.h5") and t.box is None
+    assert t.params == preset("fast").with_(method="bp", voxel_size_m=0.004)
     assert t.setting.label() == "preset=fast method=bp voxel=0.004"
+    assert make_tasks(["a/x.h5"], tmp_path, downsamples="2")[0].params.pixel_factor == 2
     # two scans of the same name in different folders never share an output
     names = scan_names(["/d1/scan.h5", "/d2/scan.h5", "/d3/other.h5"])
     assert names["/d3/other.h5"] == "other" and len(set(names.values())) == 3
@@ -103,6 +106,11 @@ def test_task_list_is_every_scan_with_every_setting(tmp_path):
         split_values("0.004,,0.006", "--voxel-size")
     with pytest.raises(InvalidParameterError, match="twice"):
         split_values("fast,fast", "--preset")
+    # a setting or box reconstruct would refuse is refused while the list is made, naming the setting
+    with pytest.raises(InvalidParameterError, match=r"setting 'preset=balanced downsample=0': pixel_factor"):
+        make_tasks(["a/x.h5"], tmp_path, downsamples="2,0")
+    with pytest.raises(InvalidParameterError, match="box Z0 = -0.1 m"):
+        make_tasks(["a/x.h5"], tmp_path, box=[-0.02, 0.02, -0.02, 0.02, -0.1, 0.05])
 
 
 def test_bad_setting_is_refused_before_anything_runs(scans, tmp_path, capsys):

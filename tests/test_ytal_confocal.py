@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from nlos_lab.app import cli_convert
+from nlos_lab.app import cli_reconstruct as reconstruct_cli
 from nlos_lab.forward import render_paired
 from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow
 from nlos_lab.io.capture import load_capture
-from nlos_lab.reconstruct import cli as reconstruct_cli
 from nlos_lab.reconstruct import preset, reconstruct
 from nlos_lab.reconstruct.recfile import read_reconstruction
 from nlos_lab.scenes import patch

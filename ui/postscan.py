@@ -1,10 +1,10 @@
 """Post-scan work in the window: the final reconstruction of a scan file, off the GUI thread.
 
-:class:`FinalReconstruction` runs :func:`nlos_lab.reconstruct.pipeline.reconstruct` on a worker thread with a
-progress callback; the callback reports each pass's backprojected positions as a share of the work and
-raises :class:`ReconstructionCancelled` once the operator pressed Cancel, so a cancel takes effect at the
-next chunk of laser positions. The result is written beside the scan (``NAME-recon.h5``, never over an
-existing file) and handed to the window by a queued signal.
+:class:`FinalReconstruction` runs the reconstruction job (:func:`nlos_lab.reconstruct.job.run_job`, the one the
+command line runs) on a worker thread; each progress step's stage and done/total become a share of the
+whole work, and the job's cancel is the operator's Cancel, which takes effect at the next stage or chunk of
+laser positions and leaves no file behind. The result is written beside the scan (``NAME-recon.h5`` and
+``NAME-recon.ply``, never over an existing file) and handed to the window by a queued signal.
 
 :class:`ReconstructPanel` holds the controls: preset, method (the methods :class:`ReconParams` knows),
 Reconstruct, Cancel and a progress bar.
@@ -12,7 +12,6 @@ Reconstruct, Cancel and a progress bar.
 
 from __future__ import annotations
 
-import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,14 +20,12 @@ from nlos_lab.ui.errors import describe_error
 from nlos_lab.ui.session import background_priority
 from PySide6 import QtCore, QtWidgets
 
-from nlos_lab.errors import NlosLabError
+from nlos_lab.errors import ReconstructionCancelled
+from nlos_lab.reconstruct.job import READING, WRITING
+from nlos_lab.reconstruct.pipeline import COARSE_PASS, FINE_PASS, ReconProgress
 
-_PASS_SHARE = {"coarse pass": (0.0, 0.3), "fine pass": (0.3, 0.95)}
-_PROGRESS = re.compile(r"^(coarse pass|fine pass)\b.*?backprojected (\d+)/(\d+)")
-
-
-class ReconstructionCancelled(NlosLabError):
-    """The operator cancelled a reconstruction (nothing was written)."""
+#: the part of the progress bar each stage of the job fills (a job without a coarse pass skips its part)
+_STAGE_SHARE = {READING: (0.0, 0.05), COARSE_PASS: (0.05, 0.3), FINE_PASS: (0.3, 0.95), WRITING: (0.95, 1.0)}
 
 
 def available_methods() -> tuple[str, ...]:
@@ -51,21 +48,20 @@ def available_presets() -> tuple[str, ...]:
     return tuple(PRESETS)
 
 
-def progress_share(message: str) -> float | None:
-    """The share (0 to 1) of the work done that a pipeline progress message reports, if it reports one."""
-    m = _PROGRESS.match(message)
-    if not m:
-        return None
-    lo, hi = _PASS_SHARE[m.group(1)]
-    done, total = int(m.group(2)), max(1, int(m.group(3)))
-    return lo + (hi - lo) * min(1.0, done / total)
+def _share(step: ReconProgress) -> float:
+    """The share (0 to 1) of the whole job done at ``step``; -1 for a stage the bar has no part for."""
+    lo, hi = _STAGE_SHARE.get(step.stage, (-1.0, -1.0))
+    return lo if lo < 0 else lo + (hi - lo) * step.fraction
 
 
 def recon_path_for(scan_path: Path) -> Path:
-    """``NAME-recon.h5`` beside the scan, or the next free ``NAME-recon-1.h5``…"""
-    from nlos_lab.ui.panels import unique_path
-
-    return unique_path(scan_path.with_name(f"{scan_path.stem}-recon.h5"))
+    """``NAME-recon.h5`` beside the scan, or the next free ``NAME-recon-1.h5``…: one whose PLY
+    (``NAME-recon.ply``) does not exist either."""
+    for k in range(10_000):
+        path = scan_path.with_name(f"{scan_path.stem}-recon{'' if k == 0 else f'-{k}'}.h5")
+        if not path.exists() and not path.with_suffix(".ply").exists():
+            return path
+    raise FileExistsError(f"no free name for the reconstruction of {scan_path} (NAME-recon-N.h5)")
 
 
 @dataclass
@@ -75,12 +71,14 @@ class FinishedReconstruction:
     recon: object                 # nlos_lab.reconstruct.pipeline.Reconstruction
     preset: str
     method: str                   # the method that ran (for "auto": the one the table chose)
+    ply_path: Path | None = None  # the surface points beside the reconstruction file
+    warnings: tuple = ()          # nlos_lab.reconstruct.job.JobWarning: partial scan, saturation, sampling
 
 
 class FinalReconstruction(QtCore.QObject):
     """One final reconstruction at a time on a worker thread; reports by signals (connect them queued)."""
 
-    progress = QtCore.Signal(float, str)      # share done (0 to 1), the pipeline's message
+    progress = QtCore.Signal(float, str)      # share of the job done (0 to 1; -1: unknown), the step's message
     finished = QtCore.Signal(object)          # FinishedReconstruction
     cancelled = QtCore.Signal(str)            # what was cancelled
     error = QtCore.Signal(object)             # ErrorReport
@@ -102,30 +100,18 @@ class FinalReconstruction(QtCore.QObject):
         self._cancel.clear()
         title = f"Reconstruction of {scan_path.name} failed"
 
-        def report(message: str) -> None:
-            if self._cancel.is_set():
-                raise ReconstructionCancelled(f"reconstruction of {scan_path.name} cancelled")
-            share = progress_share(message)
-            self.progress.emit(-1.0 if share is None else share, message)
+        def report(step: ReconProgress) -> None:
+            self.progress.emit(_share(step), step.message)
 
         def work():
             background_priority()
-            from nlos_lab.io.scanfile import read_scan
-            from nlos_lab.reconstruct import preset as preset_params
-            from nlos_lab.reconstruct import reconstruct, write_reconstruction
+            from nlos_lab.reconstruct.job import ReconJob, run_job
+            from nlos_lab.reconstruct.params import from_settings
 
             try:
-                params = preset_params(preset)
-                if method not in available_methods():
-                    raise NlosLabError(f"unknown reconstruction method {method!r}; choose one of "
-                                       f"{', '.join(available_methods())}")
-                params = params.with_(method=method)
-                report(f"reading {scan_path.name}")
-                scan = read_scan(scan_path)
-                recon = reconstruct(scan, params, progress=report, source_scan=str(scan_path.resolve()))
-                report("writing the reconstruction file")
-                out = recon_path_for(scan_path)
-                write_reconstruction(out, recon)
+                job = ReconJob(capture=scan_path, out=recon_path_for(scan_path),
+                               params=from_settings(preset, method=method))     # refuses a bad preset or method
+                result = run_job(job, progress=report, cancel=self._cancel.is_set)
             except ReconstructionCancelled as err:
                 self.cancelled.emit(str(err))
                 return
@@ -133,15 +119,17 @@ class FinalReconstruction(QtCore.QObject):
                 self.error.emit(describe_error(err, title))
                 return
             self.progress.emit(1.0, "done")
+            recon = result.recon
             ran = recon.parameters.get("method", method)          # what auto chose, or the method asked for
-            self.finished.emit(FinishedReconstruction(scan_path, out, recon, preset, ran))
+            self.finished.emit(FinishedReconstruction(scan_path, result.out, recon, preset, ran, ply_path=result.ply,
+                                                      warnings=result.warnings))
 
         self._thread = threading.Thread(target=work, name="ui-final-reconstruction", daemon=True)
         self._thread.start()
         return True
 
     def cancel(self) -> None:
-        """Stop at the next chunk of laser positions (nothing is written)."""
+        """Stop at the next stage or chunk of laser positions (nothing is written)."""
         self._cancel.set()
 
     def wait(self, timeout_s: float = 60.0) -> None:

@@ -14,13 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from nlos_lab.cli_checks import seed_arg
+from nlos_lab.cli_checks import add_scene_argument, add_seed_argument
 from nlos_lab.errors import NlosLabError
+
+DEMO_SCENE = "letters-iti"
+"""The demo images the paper's depth test (the figure of the README) rather than its protocol's scene."""
 
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "demo", help="simulated scan + live and final reconstruction, end to end",
+        "demo",
         description="Run a scan protocol on the simulated rig (simulated GD-2 on a pseudo-terminal, simulated "
                     "SC-1 on a pyusb backend, both driven by the real drivers), reconstruct it live as each "
                     "position is accepted, then run the final reconstruction, and write demo-scan.h5, "
@@ -29,12 +32,10 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("demo-out"), help="folder for the results (default demo-out)")
     p.add_argument("--protocol", default="paper-60",
                    help="protocol to run (default paper-60: the paper's 60 positions); 'preview' is quicker")
-    p.add_argument("--scene", default="letters-iti",
-                   help="hidden scene of the simulated rig (default letters-iti: I, T, I at 22, 24, 26 cm, the paper's "
-                        "depth test; mannequin, patch, plane or an .obj/.ply path)")
+    add_scene_argument(p, default=DEMO_SCENE, default_help=f"{DEMO_SCENE}: I, T, I at 22, 24, 26 cm, the paper's "
+                                                           "depth test, whatever scene the protocol names")
     p.add_argument("--preset", default="balanced", help="final reconstruction preset: fast, balanced or fine")
-    p.add_argument("--seed", type=seed_arg, default=0,
-                   help="seed of the simulated rig's noise, an integer 0 ... 2**63-1 (default 0)")
+    add_seed_argument(p)
     p.set_defaults(func=run)
 
 
@@ -43,15 +44,13 @@ def run(args) -> int:
     from nlos_lab.acquisition.protocols import load_protocol
     from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.app import logs
-    from nlos_lab.app.bench import open_bench
+    from nlos_lab.app.bench import SimRigSpec, open_bench
     from nlos_lab.app.cli_scan import RunnerStopper, file_state, stop_on_signals
-    from nlos_lab.io.scanfile import read_scan
     from nlos_lab.progress import ProgressBar
-    from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
-    from nlos_lab.reconstruct.figures import write_figure
+    from nlos_lab.reconstruct import preset
+    from nlos_lab.reconstruct.job import ReconJob, run_job
     from nlos_lab.reconstruct.kernels.selection import selected_kernel
     from nlos_lab.reconstruct.live import LiveReconstruction
-    from nlos_lab.reconstruct.ply import write_ply
 
     params = preset(args.preset)
     selected_kernel()          # a bad NLOS_KERNEL is refused before the scan, not after it
@@ -76,7 +75,7 @@ def run(args) -> int:
         with stop_on_signals(stopper.stop) as signals, \
                 logs.scan_log(scan_path, f"starting scan {scan_path} of protocol {protocol.name!r} on the simulated "
                                          f"rig (demo, scene {scene})"), \
-                open_bench(sim=True, scene=scene, seed=args.seed) as bench:
+                open_bench(SimRigSpec(scene, seed=args.seed)) as bench:
             runner = ScanRunner(protocol, bench, scan_path)
             stopper.attach(runner, signals)
 
@@ -111,19 +110,15 @@ def run(args) -> int:
     if live is not None:
         print(f"live reconstruction: {live.positions} positions on a {live.grid.shape} grid, "
               f"{live.update_s * 1e3:.0f} ms per position", file=sys.stderr)
-    scan = read_scan(scan_path)
     print(f"final reconstruction, preset {params.preset} ...", file=sys.stderr)
-    recon = reconstruct(scan, params, source_scan=str(scan_path.resolve()),
-                        progress=lambda msg: print(f"  {msg}", file=sys.stderr))
-    write_reconstruction(recon_path, recon)
-    write_ply(ply_path, recon.surface.points, recon.surface.confidence)
-    from nlos_lab.reconstruct.surfaces import resolution_warning
-    unresolved = resolution_warning(scan.setup, recon.grid)
-    if unresolved:
-        print(f"warning: {unresolved}", file=sys.stderr)
+    # with the figure of nlos-lab plot: depth map seen from the wall and confidence projections, world-frame mm
+    job = ReconJob(capture=scan_path, out=recon_path, ply_out=ply_path, figure=True, figure_out=png_path,
+                   params=params, overwrite=True)
+    result = run_job(job, progress=lambda step: print(f"  {step.message}", file=sys.stderr))
+    for warning in result.warnings:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    recon = result.recon
     depth = recon.depth_map
-    # the figure of nlos-lab plot: depth map seen from the wall and confidence projections, world-frame mm
-    write_figure(recon, png_path, overwrite=True, recon_name=recon_path.name)
     finite = depth[np.isfinite(depth)]
     print(f"scan: {scan_path} ({outcome.acquired} positions, {t_scan:.1f} s)")
     print(f"reconstruction: {recon_path} (grid {recon.grid.shape}, {recon.timings['total_s']:.1f} s)")

@@ -17,7 +17,7 @@ from nlos_lab.errors import FormatError, NlosLabError
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "plot", help="draw a reconstruction file as a figure (PNG, SVG or PDF) in world-frame mm",
+        "plot",
         description="Draw the depth map seen from the wall and the maximum projections of the confidence "
                     "volume along z, x and y, all in world-frame millimetres (x across, y up, z the distance "
                     "from the wall), with colour bars and a title naming the scan, method, preset and voxel "
@@ -89,5 +89,5 @@ def _reconstruct_capture(args):
     print(f"{args.recon} is a capture: reconstructing it with the defaults (preset balanced, method auto) "
           "for the figure", file=sys.stderr, flush=True)
     return reconstruct(scan, preset("balanced"), source_scan=os.path.abspath(args.recon),
-                       progress=lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr,
+                       progress=lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg.message}", file=sys.stderr,
                                                   flush=True))

@@ -1,7 +1,8 @@
 """``nlos-lab sweep SCAN... --out DIR``: batch reconstructions and parameter sweeps on a Dask cluster.
 
-The composition-root side of :mod:`nlos_lab.reconstruct.sweep`: it builds the task list (every scan × every setting),
-checks each setting through the reconstruct command's own parser before any work starts, opens the Dask
+The composition-root side of :mod:`nlos_lab.reconstruct.sweep`: it parses the command line into the task list
+(every scan × every setting, each setting's parameters made and checked as reconstruct makes them, before
+any work starts), opens the Dask
 client — on a :class:`distributed.LocalCluster` of worker processes on this machine (workers × numba
 threads = the cores), or on an existing scheduler given by ``--scheduler tcp://HOST:PORT`` — submits one
 Dask task per (scan, setting), prints progress on stderr (done / total, running, failed) as the workers
@@ -21,10 +22,10 @@ import uuid
 from pathlib import Path
 
 from nlos_lab.errors import InvalidParameterError, NlosLabError
+from nlos_lab.reconstruct.methods.base import parse_number
 from nlos_lab.reconstruct.sweep import (
     Progress,
     SweepTask,
-    check_tasks,
     make_tasks,
     one_line,
     plot_tradeoff,
@@ -41,9 +42,10 @@ WORKER_WAIT_S = 60
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "sweep", help="batch reconstructions and parameter sweeps on Dask (a local cluster unless --scheduler)",
+        "sweep",
         description="Reconstruct every SCAN with every combination of the listed settings, one Dask task per "
-                    "(scan, setting), each running exactly `nlos-lab reconstruct` with that command line. Writes "
+                    "(scan, setting), each running the reconstruction `nlos-lab reconstruct` runs with those "
+                    "options. Writes "
                     "one reconstruction file and PLY per task into DIR (named SCAN__SETTING.h5), summary.csv, "
                     "summary.json and the trade-off plot tradeoff.png. Re-running the same command skips outputs "
                     "that exist and validate. Without --scheduler it starts a local cluster of worker processes "
@@ -106,10 +108,11 @@ def cluster_shape(n_tasks: int, workers: int | None, threads: int | None, cores:
 
 def run(args) -> int:
     try:
+        box = None if args.box is None else [parse_number(v, f"--box {name}") for v, name in
+                                             zip(args.box, ("X0", "X1", "Y0", "Y1", "Z0", "Z1"), strict=True)]
         tasks = make_tasks(args.scans, args.out, presets=args.preset, methods=args.method,
                            voxel_sizes=args.voxel_size, wavelengths=args.wavelength, downsamples=args.downsample,
-                           box=args.box)
-        check_tasks(tasks)
+                           box=box)
         workers = _positive_int(args.workers, "--workers")
         threads = _positive_int(args.threads, "--threads")
         memory_limit = _memory_limit(args.memory_limit)

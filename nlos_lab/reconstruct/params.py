@@ -7,14 +7,32 @@ and docs/benchmarks.md.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, replace
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.reconstruct.filters import FILTERS
-from nlos_lab.reconstruct.measurements import check_factor
 
 #: The method ``auto`` lets the table of methods (nlos_lab.reconstruct.methods) choose by the capture's kind.
 AUTO_METHOD = "auto"
+
+#: The ``nlos-lab reconstruct`` option that sets a field, named in a refusal beside the field so that one
+#: wording serves a script and the command line alike.
+_OPTION = {"voxel_size_m": "--voxel-size", "pixel_factor": "--downsample", "time_factor": "--downsample"}
+
+
+def _option(field: str) -> str:
+    option = _OPTION.get(field)
+    return f" ({option})" if option else ""
+
+
+def _positive_integer(field: str, value) -> int:
+    """``value`` as an int when it is a whole number >= 1 (2.0 from a parsed command line is 2), else the
+    field's refusal."""
+    if (isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value)
+            or int(value) != value or value < 1):
+        raise InvalidParameterError(f"{field} must be a positive integer{_option(field)}, got {value!r}")
+    return int(value)
 
 
 @dataclass(frozen=True)
@@ -59,11 +77,13 @@ class ReconParams:
     def __post_init__(self):
         for name in ("voxel_size_m", "coarse_voxel_m", "log_sigma_m", "conf_k"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise InvalidParameterError(f"{name} must be a positive number, got {value!r}")
+            if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                unit = " of metres" if name.endswith("_m") else ""
+                raise InvalidParameterError(f"{name} must be a positive number{unit}{_option(name)}, got {value!r}")
         for name in ("pixel_factor", "time_factor", "coarse_pixel_factor", "coarse_time_factor",
                      "conf_window", "coarse_conf_window", "max_voxels", "chunk_positions", "adaptive_block"):
-            check_factor(name, getattr(self, name))
+            # stored as int: a whole number given as 2.0 records as 2
+            object.__setattr__(self, name, _positive_integer(name, getattr(self, name)))
         if not (math.isfinite(self.alpha) and self.alpha >= 0):
             raise InvalidParameterError(f"alpha must be >= 0, got {self.alpha}")
         if self.filter not in FILTERS:
@@ -81,7 +101,7 @@ class ReconParams:
         if not (math.isfinite(self.adaptive_keep) and 0 <= self.adaptive_keep <= 1):
             raise InvalidParameterError(f"adaptive_keep must be in [0, 1], got {self.adaptive_keep}")
         if self.memory_budget_bytes is not None:
-            check_factor("memory_budget_bytes", self.memory_budget_bytes)
+            _positive_integer("memory_budget_bytes", self.memory_budget_bytes)
         from nlos_lab.reconstruct import methods
 
         methods.check_name(self.method)
@@ -142,6 +162,32 @@ PRESETS: dict[str, ReconParams] = {
     # adaptive refinement: same surfaces as the full fine grid (tests/test_recon_adaptive.py), fewer updates
     "fine": ReconParams(preset="fine", voxel_size_m=1.7e-3, pixel_factor=1, time_factor=1, adaptive=True),
 }
+
+
+def from_settings(name: str = "balanced", *, method: str | None = None, voxel_size_m: float | None = None,
+                  downsample: float | None = None, options: dict | None = None) -> ReconParams:
+    """The preset ``name`` with the settings that ``nlos-lab reconstruct`` and ``nlos-lab sweep`` change
+    (None: the preset's own): ``downsample`` sums that many pixels and time bins in the fine pass;
+    ``options`` maps method parameters by key (a field such as ``wavelength_m``, or a key of ``options``).
+    ReconParams checks every value, in its own wording."""
+    params = preset(name)
+    changes: dict = {}
+    if method is not None:
+        changes["method"] = method
+    if voxel_size_m is not None:
+        changes["voxel_size_m"] = voxel_size_m
+    if downsample is not None:
+        whole = isinstance(downsample, float) and downsample.is_integer()     # "2" parsed as a number
+        changes["pixel_factor"] = changes["time_factor"] = int(downsample) if whole else downsample
+    extra = {}
+    for key, value in (options or {}).items():
+        if key in ReconParams.__dataclass_fields__:
+            changes[key] = value
+        else:
+            extra[key] = value
+    if extra:
+        changes["options"] = tuple({**dict(params.options), **extra}.items())
+    return params.with_(**changes)
 
 
 def preset(name: str) -> ReconParams:

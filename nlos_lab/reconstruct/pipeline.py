@@ -1,4 +1,11 @@
-"""The whole reconstruction: coarse pass → fine grid → backprojection → filter → confidence → surfaces."""
+"""The whole reconstruction: coarse pass → fine grid → backprojection → filter → confidence → surfaces.
+
+Progress is reported as :class:`ReconProgress` objects, one stage at a time (:data:`COARSE_PASS`, then
+:data:`FINE_PASS`): each stage starts at ``done = 0`` and ends at ``done == total``. A pass that backprojects
+laser positions counts them (``total`` = the acquired positions); a pass that counts nothing (a Fourier-domain
+method, adaptive refinement) runs from 0/1 to 1/1 with its steps as messages. A progress callable that
+raises stops the reconstruction there (between stages, or between chunks of positions).
+"""
 
 from __future__ import annotations
 
@@ -32,8 +39,62 @@ from nlos_lab.reconstruct.prepared import PreparedScan
 from nlos_lab.reconstruct.surfaces import Surface, extract_surface
 from nlos_lab.saturation import saturation_report
 
-Progress = Callable[[str], None]
+COARSE_PASS = "coarse pass"
+FINE_PASS = "fine pass"
 
+
+@dataclass(frozen=True)
+class ReconProgress:
+    """How far one stage of a reconstruction is: ``done`` of ``total`` units (laser positions, or 0/1 → 1/1
+    for a stage that counts none), and a one-line ``message`` for people (``str()`` gives it)."""
+
+    stage: str
+    done: int
+    total: int
+    message: str
+
+    def __post_init__(self):
+        if not (isinstance(self.total, int) and self.total >= 1 and isinstance(self.done, int)
+                and 0 <= self.done <= self.total):
+            raise ValueError(f"progress of {self.stage!r} needs 0 <= done <= total and total >= 1, "
+                             f"got {self.done}/{self.total}")
+
+    @property
+    def fraction(self) -> float:
+        """The share of this stage done, 0 to 1."""
+        return self.done / self.total
+
+    def __str__(self) -> str:
+        return self.message
+
+
+Progress = Callable[[ReconProgress], None]
+
+
+class _Stage:
+    """The progress of one pass, sent to ``sink``: counted positions (``count``), or steps that count
+    nothing (``note``, at 0/1) closed by ``finish`` at 1/1."""
+
+    def __init__(self, sink: Progress | None, stage: str, total: int):
+        self.sink, self.stage, self.total, self.done = sink, stage, max(1, int(total)), 0
+
+    def _send(self, message: str) -> None:
+        if self.sink is not None:
+            self.sink(ReconProgress(self.stage, self.done, self.total, message))
+
+    def note(self, message: str) -> None:
+        self._send(message)
+
+    def count(self, done: int, total: int) -> None:
+        self.total = max(1, int(total))
+        self.done = min(max(0, int(done)), self.total)
+        self._send(f"{self.stage}: backprojected {done}/{total} laser positions")
+
+    def finish(self, what: str) -> None:
+        """Close the stage at done == total, unless its last count already got there."""
+        if self.done < self.total:
+            self.done = self.total
+            self._send(f"{self.stage}: {what} done")
 
 
 @dataclass
@@ -80,10 +141,10 @@ def check_scan_data(scan) -> list[int]:
 
 
 def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, time_factor: int, window: int,
-            progress: Progress | None, label: str, chunk: int | None = -1, kept_voxels: int = 0,
-            method: Method | None = None) -> Volume:
+            stage: _Stage, chunk: int | None = -1, kept_voxels: int = 0, method: Method | None = None) -> Volume:
     """One pass over ``grid`` by ``method`` (the coarse pass is always backprojection; docs/reconstruction.md)."""
     method = method or methods.coarse_method()
+    label = stage.stage
     chunk = params.chunk_positions if chunk == -1 else chunk
     kept_voxels += method.extra_voxels(grid)
     if grid.n_voxels > params.max_voxels:
@@ -93,17 +154,13 @@ def _volume(scan, grid: VoxelGrid, params: ReconParams, *, pixel_factor: int, ti
     if method.counts_updates:
         check_memory(scan, grid, params, label, pixel_factor=pixel_factor, time_factor=time_factor, chunk=chunk,
                      kept_voxels=kept_voxels)
-
-    def report(done, total):
-        if progress is not None:
-            progress(f"{label}: backprojected {done}/{total} laser positions")
-
     t0 = time.perf_counter()
     heat, updates = method.volume(scan, grid, params, pixel_factor=pixel_factor, time_factor=time_factor,
-                                  chunk=chunk, report=report, progress=progress)
+                                  chunk=chunk, report=stage.count, note=stage.note)
     if tuple(np.shape(heat)) != tuple(grid.shape):
         raise ReconstructionError(f"{method.title} returned a volume of shape {np.shape(heat)}, expected {grid.shape}")
     t_bp = time.perf_counter() - t0
+    stage.finish(method.title)
     filt = method.filtered(heat, grid, params)
     conf = confidence(filt, k=params.conf_k, v0=params.conf_v0, window=window)
     return Volume(grid=grid, heatmap=heat, filtered=filt, confidence=conf, updates=updates, backprojection_s=t_bp)
@@ -121,7 +178,7 @@ def check_memory(scan, grid: VoxelGrid, params: ReconParams, label: str, *, pixe
     check_fits(est, params, label, grid.shape, float(np.max(grid.voxel_size)))
 
 
-def _adaptive_volume(scan, grid: VoxelGrid, params: ReconParams, positions, coarse_voxel_m, progress,
+def _adaptive_volume(scan, grid: VoxelGrid, params: ReconParams, positions, coarse_voxel_m, stage: _Stage,
                      kept_voxels=0):
     """The fine pass by adaptive refinement (adaptive.py); levels no coarser than ``coarse_voxel_m`` (m)."""
     if grid.n_voxels > params.max_voxels:
@@ -132,7 +189,9 @@ def _adaptive_volume(scan, grid: VoxelGrid, params: ReconParams, positions, coar
                  time_factor=params.time_factor, chunk=None, adaptive=True, kept_voxels=kept_voxels)
     prepared = PreparedScan(scan, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
                             positions=positions)
-    return refine(prepared, grid, params, coarse_voxel_m=coarse_voxel_m, progress=progress)
+    vol = refine(prepared, grid, params, coarse_voxel_m=coarse_voxel_m, progress=stage.note)
+    stage.finish("adaptive refinement")
+    return vol
 
 
 def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: VoxelGrid | None = None,
@@ -141,6 +200,7 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
 
     Without ``box``/``grid`` a coarse pass over the reachable search volume finds the object and sets the
     fine grid; ``box`` = (x0, x1, y0, y1, z0, z1) m in the world frame, or an explicit ``grid``, skips it.
+    ``progress`` receives a :class:`ReconProgress` per step (see the module docstring).
     """
     params = params or ReconParams()
     t_start = time.perf_counter()
@@ -159,11 +219,13 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         lo = np.array(box[0::2], dtype=np.float64)
         hi = np.array(box[1::2], dtype=np.float64)
         grid = VoxelGrid.from_world_box(lo, hi, params.voxel_size_m, axes=wall_frame(setup.wall_normal))
+    adaptive = method.adaptive(scan, params)
+    # the fine pass counts laser positions where its method backprojects them one chunk at a time
+    fine = _Stage(progress, FINE_PASS, len(positions) if method.counts_updates and not adaptive else 1)
     on_own_grid = grid is None and method.own_grid
     if on_own_grid:
         grid = method.capture_grid(scan, params)        # the capture's own lattice: no search, no resampling
-        if progress is not None:
-            progress(f"{method.title} on the capture's own lattice: {grid.shape} samples")
+        fine.note(f"{method.title} on the capture's own lattice: {grid.shape} samples")
     elif grid is not None:
         grid.check_facing(setup.wall_normal)
         check_box_reach(setup, grid, scan.jitter_s[positions])
@@ -172,11 +234,11 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
         # captures imported from y-tal may span a wider relay wall: the search cube covers it
         search_size_m, coarse_voxel_m = coarse_search_extent(setup, params.coarse_voxel_m)
         search = search_grid(setup, coarse_voxel_m, jitter_s=scan.jitter_s[positions], size_m=search_size_m)
-        if progress is not None:
-            progress(f"coarse pass: {search.shape} voxels of {coarse_voxel_m * 1e3:.1f} mm")
+        coarse = _Stage(progress, COARSE_PASS, len(positions))
+        coarse.note(f"coarse pass: {search.shape} voxels of {coarse_voxel_m * 1e3:.1f} mm")
         coarse_vol = _volume(scan, search, params, pixel_factor=params.coarse_pixel_factor,
                              time_factor=params.coarse_time_factor, window=params.coarse_conf_window,
-                             progress=progress, label="coarse pass", chunk=None)
+                             stage=coarse, chunk=None)
         core = object_mask(coarse_vol.confidence, params.coarse_threshold, heat=coarse_vol.heatmap,
                            min_heat=params.coarse_min_heat,
                            compensation=falloff_compensation(setup, search, params.alpha))
@@ -187,25 +249,23 @@ def reconstruct(scan, params: ReconParams | None = None, *, box=None, grid: Voxe
             pts, weights, search, setup.wall_normal, params.voxel_size_m, params.margin_m, params.orient,
             extent_points=extent, max_voxels=params.max_voxels,
             resolution=capture_resolution(scan, pixel_factor=params.pixel_factor, time_factor=params.time_factor))
-        if voxel_note is not None and progress is not None:
-            progress(voxel_note)
+        if voxel_note is not None:
+            coarse.note(voxel_note)
         timings["coarse_s"] = time.perf_counter() - t0
         timings["coarse_backprojection_s"] = coarse_vol.backprojection_s
         timings["coarse_updates"] = coarse_vol.updates
         coarse_info = {"grid": search.to_dict(), "object_voxels": len(pts), "extent_voxels": len(extent),
                        "voxel_note": voxel_note}
         coarsest_level_m = float(np.max(search.voxel_size))
-    if progress is not None:
-        progress(f"fine pass: {grid.shape} voxels of {' × '.join(f'{v * 1e3:.2f}' for v in grid.voxel_size)} mm, "
-                 f"{len(positions)} positions")
-    adaptive = method.adaptive(scan, params)
+    fine.note(f"fine pass: {grid.shape} voxels of {' × '.join(f'{v * 1e3:.2f}' for v in grid.voxel_size)} mm, "
+              f"{len(positions)} positions")
     if adaptive:
-        vol = _adaptive_volume(scan, grid, params, positions, coarsest_level_m, progress,
+        vol = _adaptive_volume(scan, grid, params, positions, coarsest_level_m, fine,
                                kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels)
         timings["adaptive_levels"] = [level.to_dict() for level in vol.levels]
     else:
         vol = _volume(scan, grid, params, pixel_factor=params.pixel_factor, time_factor=params.time_factor,
-                      window=params.conf_window, progress=progress, label="fine pass",
+                      window=params.conf_window, stage=fine,
                       kept_voxels=0 if coarse_vol is None else coarse_vol.grid.n_voxels, method=method)
     t0 = time.perf_counter()
     wall_point = setup.laser_spots.mean(axis=0)

@@ -2,12 +2,14 @@
 
 A sweep is every combination of a list of scans with the settings spanned by the axes ``preset``,
 ``method``, ``voxel size``, ``wavelength`` and ``downsample`` (one value each, or several), with one
-optional box for all. Each combination is one :class:`SweepTask`: the ``nlos-lab reconstruct`` command line
-that makes it (its own argument definitions and parameter checks, so every option that command gains is
-passed through unchanged), and the reconstruction file it writes, named from the scan and the setting.
+optional box for all. Each combination is one :class:`SweepTask`: the scan, the :class:`Setting` as typed
+(it names the output and the summary's columns), the :class:`ReconParams` made from it the way
+``nlos-lab reconstruct`` makes them (:func:`~nlos_lab.reconstruct.params.from_settings`, which refuses what
+reconstruct refuses), the box, and the reconstruction file it writes.
 
-:func:`run_task` runs one task in the calling process, exactly as ``nlos-lab reconstruct`` with that command
-line would (it calls the command's own ``run``), after three checks that make a batch robust:
+:func:`run_task` runs one task in the calling process as a :class:`~nlos_lab.reconstruct.job.ReconJob`
+through :func:`~nlos_lab.reconstruct.job.run_job`, the function ``nlos-lab reconstruct`` runs, so the files
+are those the command writes; before it, three checks make a batch robust:
 
 * an output that already exists and validates (read back with the reconstruction-file reader, written
   from the same scan with the same parameters) is kept and the task reports ``skipped``; an output that
@@ -19,8 +21,9 @@ line would (it calls the command's own ``run``), after three checks that make a 
   memory limit), and a task that would not fit is refused with the estimate instead of being killed.
 
 A task never raises: it returns its summary row (status ``done``, ``skipped``, ``failed`` or ``refused``
-with a one-line reason), so one bad scan never stops the batch. Where the scan holds ground truth the row
-carries the accuracy (Chamfer distance, outlier fraction; ``reconstruct/accuracy.py``).
+with a one-line reason: the message of the error that stopped it), so one bad scan never stops the batch.
+Where the scan holds ground truth the row carries the accuracy (Chamfer distance, outlier fraction;
+``reconstruct/accuracy.py``).
 
 Nothing here knows about Dask: ``nlos_lab/app/cli_sweep.py`` (the composition root) runs the tasks on a
 cluster; :func:`run_sequential` runs them one after another in this process (benchmarks, the baseline).
@@ -28,11 +31,8 @@ cluster; :func:`run_sequential` runs them one after another in this process (ben
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import csv
 import hashlib
-import io
 import itertools
 import json
 import math
@@ -44,6 +44,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from nlos_lab.errors import InvalidParameterError, MemoryBudgetError, NlosLabError
+from nlos_lab.reconstruct.job import ReconJob, checked_box, run_job
+from nlos_lab.reconstruct.methods.base import parse_number
+from nlos_lab.reconstruct.params import ReconParams, from_settings
 
 #: the sweep's axes: (field of :class:`Setting`, reconstruct option, short tag in file names, label)
 AXES = (
@@ -69,8 +72,8 @@ OUTLIER_M = 0.01      # the outlier distance of the accuracy figures (as bench/t
 
 @dataclass(frozen=True)
 class Setting:
-    """One point of the sweep's parameter space; values are the command-line text (None: reconstruct's
-    default), so they reach ``nlos-lab reconstruct`` exactly as a user would type them."""
+    """One point of the sweep's parameter space as the user typed it (None: reconstruct's default); the
+    text names the output file and fills the summary's columns."""
 
     preset: str = "balanced"
     method: str | None = None
@@ -78,13 +81,16 @@ class Setting:
     wavelength: str | None = None
     downsample: str | None = None
 
-    def argv(self) -> list[str]:
-        out: list[str] = []
-        for name, option, _, _ in AXES:
-            value = getattr(self, name)
-            if value is not None:
-                out += [option, str(value)]
-        return out
+    def params(self) -> ReconParams:
+        """The parameters of this setting, made and checked as ``nlos-lab reconstruct`` makes them from
+        the same options (InvalidParameterError for a value it refuses)."""
+        def number(text, option):
+            return None if text is None else parse_number(text, option)
+
+        wavelength = number(self.wavelength, "--wavelength")
+        return from_settings(self.preset, method=self.method, voxel_size_m=number(self.voxel_size, "--voxel-size"),
+                             downsample=number(self.downsample, "--downsample"),
+                             options=None if wavelength is None else {"wavelength_m": wavelength})
 
     def label(self) -> str:
         """``preset=fast voxel=0.003`` (the summary's ``setting`` column)."""
@@ -98,12 +104,13 @@ class Setting:
 
 @dataclass(frozen=True)
 class SweepTask:
-    """One (scan, setting) combination and the reconstruction file it writes."""
+    """One (scan, setting) combination, its parameters, and the reconstruction file it writes."""
 
     scan: str                       # the scan's path as the workers see it
     setting: Setting
+    params: ReconParams             # the setting's parameters
     out: str                        # the reconstruction file (its PLY goes beside it)
-    box: tuple[str, ...] | None = None
+    box: tuple[float, ...] | None = None    # metres, world frame (checked by the job's rules)
 
     @property
     def name(self) -> str:
@@ -113,17 +120,14 @@ class SweepTask:
     def ply(self) -> str:
         return os.path.splitext(self.out)[0] + ".ply"
 
-    def argv(self) -> list[str]:
-        """The ``nlos-lab reconstruct`` command line (without the program name) of this task."""
-        argv = [self.scan, "--out", self.out, *self.setting.argv()]
-        if self.box is not None:
-            argv += ["--box", *self.box]
-        return argv
+    def job(self, scan=None) -> ReconJob:
+        """The task as a reconstruction job (``scan``: the capture, when it is read already)."""
+        return ReconJob(capture=self.scan, scan=scan, out=self.out, params=self.params, box=self.box)
 
     def base_row(self) -> dict:
         row = dict.fromkeys(COLUMNS)
         row.update(scan=self.scan, setting=self.setting.label(), status="not run", reason="", out=self.out,
-                   box=None if self.box is None else " ".join(self.box), **asdict(self.setting))
+                   box=None if self.box is None else " ".join(repr(b) for b in self.box), **asdict(self.setting))
         return row
 
 
@@ -159,9 +163,11 @@ def make_tasks(scans, out_dir, *, presets=None, methods=None, voxel_sizes=None, 
                downsamples=None, box=None) -> list[SweepTask]:
     """Every (scan, setting) combination, scans outermost, then the axes in the order of :data:`AXES`.
 
-    Each axis is a comma-separated string (as on the command line), a list, or None (not swept). Scan
-    paths and ``out_dir`` are made absolute against this process's working directory: on a cluster the
-    workers must see them at the same place (a shared filesystem). A scan listed twice is one scan.
+    Each axis is a comma-separated string (as on the command line), a list, or None (not swept); ``box``:
+    six numbers (metres) or None. A setting or box that reconstruct would refuse is refused here, before
+    any task runs (InvalidParameterError naming the setting). Scan paths and ``out_dir`` are made absolute
+    against this process's working directory: on a cluster the workers must see them at the same place (a
+    shared filesystem). A scan listed twice is one scan.
     """
     def values(v, option):
         if v is None or isinstance(v, str):
@@ -176,56 +182,17 @@ def make_tasks(scans, out_dir, *, presets=None, methods=None, voxel_sizes=None, 
         raise InvalidParameterError("a sweep needs at least one scan")
     names = scan_names(paths)
     out_dir = os.path.abspath(os.fspath(out_dir))
-    box_t = None if box is None else tuple(str(b) for b in box)
-    tasks = []
-    for scan in paths:
-        for combo in itertools.product(*axes):
-            setting = Setting(*combo)
-            tasks.append(SweepTask(scan=scan, setting=setting, box=box_t,
-                                   out=os.path.join(out_dir, f"{names[scan]}__{setting.slug()}.h5")))
-    return tasks
-
-
-# --- the reconstruct command's own parameter path ---------------------------------------------------------------
-
-class _RaisingParser(argparse.ArgumentParser):
-    """The reconstruct command's arguments, raising a one-line InvalidParameterError instead of exiting."""
-
-    def error(self, message):
-        raise InvalidParameterError(f"reconstruct options: {message}")
-
-
-def reconstruct_args(argv: list[str]) -> argparse.Namespace:
-    """``argv`` parsed with ``nlos-lab reconstruct``'s own argument definitions."""
-    from nlos_lab.reconstruct.cli import add_arguments
-
-    parser = _RaisingParser(prog="nlos-lab reconstruct", add_help=False)
-    add_arguments(parser)
-    return parser.parse_args(argv)
-
-
-def task_params(task: SweepTask):
-    """``(args, ReconParams, box)`` of a task, through the reconstruct command's parser and checks."""
-    from nlos_lab.reconstruct.cli import params_from_args
-
-    args = reconstruct_args(task.argv())
-    params, box = params_from_args(args)
-    return args, params, box
-
-
-def check_tasks(tasks: list[SweepTask]) -> None:
-    """Refuse (InvalidParameterError, naming the setting) a sweep with a setting reconstruct would refuse,
-    before any work starts."""
-    seen = set()
-    for task in tasks:
-        key = (task.setting, task.box)
-        if key in seen:
-            continue
-        seen.add(key)
+    box_m = checked_box(box)
+    settings = {}
+    for combo in itertools.product(*axes):
+        setting = Setting(*combo)
         try:
-            task_params(task)
+            settings[setting] = setting.params()
         except InvalidParameterError as err:
-            raise InvalidParameterError(f"setting {task.setting.label()!r}: {err}") from None
+            raise InvalidParameterError(f"setting {setting.label()!r}: {err}") from None
+    return [SweepTask(scan=scan, setting=setting, params=params, box=box_m,
+                      out=os.path.join(out_dir, f"{names[scan]}__{setting.slug()}.h5"))
+            for scan in paths for setting, params in settings.items()]
 
 
 # --- one task -----------------------------------------------------------------------------------------------------
@@ -234,31 +201,11 @@ def one_line(text) -> str:
     return " ".join(str(text).split())
 
 
-def _reconstruct_reason(code: int, stderr_text: str) -> str:
-    prefix = "nlos-lab reconstruct: error:"
-    lines = [ln.strip() for ln in stderr_text.splitlines() if ln.strip()]
-    for line in reversed(lines):
-        if line.startswith(prefix):
-            return one_line(line[len(prefix):])
-    return f"nlos-lab reconstruct exited with status {code}" + (f": {one_line(lines[-1])}" if lines else "")
-
-
-def _run_reconstruct(args: argparse.Namespace, scan) -> tuple[int, str, str]:
-    """Run the reconstruct command's own ``run`` on ``args`` and the ``scan`` already read from ``args.scan``;
-    its stdout and stderr are captured (a batch reports through its summary, not through hundreds of
-    progress lines)."""
-    from nlos_lab.reconstruct.cli import run
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = int(run(args, scan=scan) or 0)
-    return code, out.getvalue(), err.getvalue()
-
-
-def _matches(task: SweepTask, params, box, rec) -> str | None:
+def _matches(task: SweepTask, rec) -> str | None:
     """Why an existing reconstruction file is not this task's output (None: it is)."""
     if os.path.abspath(rec.source_scan) != os.path.abspath(task.scan):
         return f"it was made from {rec.source_scan!r}"
+    params, box = task.params, task.box
     for key, value in params.to_dict().items():
         if value is None:
             continue                # "the default": the file may hold the value the method chose
@@ -280,7 +227,7 @@ def _matches(task: SweepTask, params, box, rec) -> str | None:
     return None
 
 
-def existing_output(task: SweepTask, params, box):
+def existing_output(task: SweepTask):
     """``(ReconstructionFile or None, why not)`` for the task's output file as it is on disk."""
     from nlos_lab.reconstruct.recfile import read_reconstruction
 
@@ -290,7 +237,7 @@ def existing_output(task: SweepTask, params, box):
         rec = read_reconstruction(task.out)
     except (NlosLabError, OSError) as err:
         return None, f"it does not validate: {one_line(err)}"
-    why = _matches(task, params, box, rec)
+    why = _matches(task, rec)
     return (rec, None) if why is None else (None, why)
 
 
@@ -394,12 +341,7 @@ def _run_task(task: SweepTask, row: dict, budget_bytes, budget_source, where) ->
     from nlos_lab.reconstruct.memory import available_bytes
     from nlos_lab.reconstruct.recfile import read_reconstruction
 
-    try:
-        args, params, box = task_params(task)
-    except InvalidParameterError as err:
-        row.update(status="failed", reason=one_line(err))
-        return
-    rec, why = existing_output(task, params, box)
+    rec, why = existing_output(task)
     try:
         with open(task.scan, "rb"):
             pass
@@ -430,19 +372,22 @@ def _run_task(task: SweepTask, row: dict, budget_bytes, budget_source, where) ->
         budget_bytes, budget_source = available_bytes(), "the memory available (MemAvailable)"
     if budget_bytes is not None:
         try:
-            row["memory_estimate_bytes"] = check_memory_before(scan, params, box, budget_bytes, budget_source)
+            row["memory_estimate_bytes"] = check_memory_before(scan, task.params, task.box, budget_bytes,
+                                                               budget_source)
         except MemoryBudgetError as err:
             row.update(status="refused", reason=one_line(err),
                        memory_estimate_bytes=getattr(err, "estimate_bytes", None))
             return
         except NlosLabError:
-            pass                    # reconstruct reports a bad box or scan in its own words below
+            pass                    # the job reports a bad box or scan in its own words below
     truth = getattr(scan, "ground_truth", None)
-    code, _, err_text = _run_reconstruct(args, scan)
-    del scan                        # the reconstruction is written; free the images before reading it back
-    if code != 0:
-        row.update(status="failed", reason=_reconstruct_reason(code, err_text))
+    try:
+        run_job(task.job(scan))
+    except NlosLabError as err:
+        row.update(status="failed", reason=one_line(err))
         return
+    finally:
+        del scan                    # the images are not needed any more; free them before reading the result back
     try:
         rec = read_reconstruction(task.out)
     except (NlosLabError, OSError) as err:
@@ -553,39 +498,17 @@ def plot_tradeoff(rows: list[dict], path) -> Path | None:
     """The trade-off plot: reconstruction time (log) against the Chamfer distance to the ground truth,
     one series per scan, each point labelled with its setting; where no scan holds ground truth, against
     the number of surface points. None when no task has a result to plot."""
-    good = [r for r in rows if r.get("status") in ("done", "skipped") and r.get("total_s")]
-    if not good:
-        return None
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import FuncFormatter
+    from nlos_lab.reconstruct.tradeoff import draw_tradeoff
 
+    good = [r for r in rows if r.get("status") in ("done", "skipped") and r.get("total_s")]
     accuracy = any(r.get("chamfer_m") is not None for r in good)
-    fig = Figure(figsize=(8, 5), dpi=110)       # no pyplot: no global state, no window
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    for scan in dict.fromkeys(r["scan"] for r in good):
-        pts = [r for r in good if r["scan"] == scan and (not accuracy or r.get("chamfer_m") is not None)]
-        if not pts:
-            continue
-        xs = [r["total_s"] for r in pts]
-        ys = [r["chamfer_m"] * 1e3 if accuracy else r["points"] for r in pts]
-        ax.plot(xs, ys, "o", label=Path(scan).name)
-        for x, y, r in zip(xs, ys, pts, strict=True):
-            ax.annotate(r["setting"].replace("preset=", ""), (x, y), textcoords="offset points", xytext=(4, 4),
-                        fontsize=7)
-    ax.set_xscale("log")
-    seconds = FuncFormatter(lambda v, _: f"{v:g}")
-    ax.xaxis.set_major_formatter(seconds)
-    ax.xaxis.set_minor_formatter(seconds)
-    ax.set_xlabel("reconstruction time, s (log scale)")
-    ax.set_ylabel("Chamfer distance to the ground truth, mm" if accuracy else "surface points")
-    ax.set_title("nlos-lab sweep: speed vs " + ("accuracy" if accuracy else "surface points"))
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
-    return path
+    scans = list(dict.fromkeys(r["scan"] for r in good))
+    short = {Path(scan).name for scan in scans}
+    legend = {scan: Path(scan).name if len(short) == len(scans) else scan for scan in scans}
+    series: dict[str, list] = {}
+    for r in good:
+        value = (None if r.get("chamfer_m") is None else r["chamfer_m"] * 1e3) if accuracy else r["points"]
+        series.setdefault(legend[r["scan"]], []).append((r["total_s"], value, r["setting"].replace("preset=", "")))
+    return draw_tradeoff(series, path, title="nlos-lab sweep: speed vs " + ("accuracy" if accuracy else
+                                                                             "surface points"),
+                         y_label="Chamfer distance to the ground truth, mm" if accuracy else "surface points")

@@ -92,8 +92,12 @@ class Method:
         raise NotImplementedError(f"method {self.name} reconstructs on the pipeline's grid, not its own")
 
     def volume(self, scan, grid, params, *, pixel_factor: int, time_factor: int, chunk, report,
-               progress=None) -> tuple[np.ndarray, int]:
-        """``(volume on grid (float64 or float32, grid.shape), voxel × measurement updates)``."""
+               note) -> tuple[np.ndarray, int]:
+        """``(volume on grid (float64 or float32, grid.shape), voxel × measurement updates)``.
+
+        ``report(done, total)``: laser positions backprojected so far, after each chunk (a method that
+        backprojects positions calls it); ``note(message)``: a step that counts no positions (one line,
+        e.g. an FFT). Either may raise to stop the reconstruction (a cancel): let it propagate."""
         raise NotImplementedError
 
     def filtered(self, heat: np.ndarray, grid, params) -> np.ndarray:

@@ -17,7 +17,7 @@ class Backprojection(Method):
     def auto_rank(self, kind: str) -> int | None:
         return {STREAK: 0, PAIRED: 0, CONFOCAL: 2}.get(kind)
 
-    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, progress=None):
+    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, note):
         if getattr(scan, "is_paired", False):
             from nlos_lab.reconstruct.backprojection import backproject_scan
 

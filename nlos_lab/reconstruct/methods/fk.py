@@ -54,12 +54,12 @@ class FkMigration(ConfocalLatticeMethod):
     summary = "f-k migration; confocal captures on a planar grid, on the capture's own lattice"
     confocal_rank = 1
 
-    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, progress=None):
+    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, note):
         from nlos_lab.reconstruct.fk import fk_volume, lattice_time_factor
 
         tf = lattice_time_factor(scan, params)
         use = params.with_(time_factor=tf) if is_lattice_grid(scan, grid, tf) else params
-        vol = np.asarray(fk_volume(scan, grid, use, progress=progress), dtype=np.float64)
+        vol = np.asarray(fk_volume(scan, grid, use, progress=note), dtype=np.float64)
         if vol.shape != tuple(grid.shape):
             raise ReconstructionError(f"f-k migration returned a volume of shape {vol.shape}, expected {grid.shape}")
         return vol, 0

@@ -43,12 +43,12 @@ class LightConeTransform(ConfocalLatticeMethod):
                      _radiometry, metavar="auto|diffuse|retroreflective"),
     )
 
-    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, progress=None):
+    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, note):
         from nlos_lab.reconstruct.fk import lattice_time_factor, same_grid
         from nlos_lab.reconstruct.lct import lct_volume
 
         result = lct_volume(scan, params, snr=params.option("lct_snr"), time_factor=lattice_time_factor(scan, params),
-                            diffuse=diffuse_for(scan, params), progress=progress)
+                            diffuse=diffuse_for(scan, params), progress=note)
         own = result.grid()
         values = np.asarray(result.values, dtype=np.float32)
         if same_grid(own, grid):            # the capture's own lattice: the samples are the voxels

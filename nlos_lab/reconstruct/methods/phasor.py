@@ -49,7 +49,7 @@ class PhasorFields(Method):
         super().check(scan, params)
         phasor_pulse(params, scan.setup.time_bin_s, params.time_factor)   # a λ the bins cannot carry is refused
 
-    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, progress=None):
+    def volume(self, scan, grid, params, *, pixel_factor, time_factor, chunk, report, note):
         from nlos_lab.reconstruct.phasor import phasor_backprojector
 
         pb = phasor_backprojector(scan, grid, params, pixel_factor=pixel_factor, time_factor=time_factor)
