@@ -40,6 +40,14 @@ DEFAULT_CAMERA_LINE_LENGTH_M = 0.20
 DEFAULT_LASER_ORIGIN_M = (0.08, 0.0, 0.58)
 DEFAULT_CAMERA_ORIGIN_M = (-0.08, 0.0, 0.58)
 
+# The simulated rig's defaults, the one home every face reads them from (the rig, the bench opener, the
+# command line's options, the simulators' firmware, the window): the paper's camera above (DEFAULT_PIXELS x
+# DEFAULT_BINS), the scene it hides when none is named and the seed of its noise draws.
+DEFAULT_SCENE = "patch"
+DEFAULT_SEED = 0
+MAX_SEED = 2**63 - 1
+"""Seeds are recorded in scan files as 64-bit integers; numpy's generators take any non-negative integer."""
+
 
 def _as_vec3(name: str, value) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)

@@ -1,6 +1,7 @@
 """The in-memory scan: geometry, raw streak images and the calibration that corrects them on read.
 
-Raw counts are never modified here; :meth:`Scan.corrected_images` returns corrected copies.
+Raw counts are never modified here; :meth:`Scan.corrected_images` returns corrected copies, made by
+:class:`FrameCorrection`, the one frame correction of the package.
 """
 
 from __future__ import annotations
@@ -115,33 +116,62 @@ class Scan:
             return np.ones(self.setup.n_pixels, dtype=bool)
         return self.calibration_spot.pixel_mask(self.setup.n_pixels)
 
-    def corrected_image(self, i: int, *, resample_time_axis: bool = True) -> np.ndarray:
-        """Position ``i`` corrected: (raw − background) / flat_field / power, float32 (P, T).
+    @property
+    def frame_correction(self) -> FrameCorrection:
+        """The correction this scan's frames get on read (its background, flat field and time axis)."""
+        return FrameCorrection(self.background, self.flat_field, self.time_axis_s, self.setup.window.bin_centres_s())
 
-        Jitter is not applied here (it is a time offset, applied with sub-bin accuracy by the
-        reconstruction through :attr:`jitter_s`). When the camera reported a non-linear time axis, the
-        image is resampled onto the linear axis of ``time_start``/``time_bin`` (linear interpolation).
-        """
+    def corrected_image(self, i: int, *, resample_time_axis: bool = True) -> np.ndarray:
+        """Position ``i`` corrected by :attr:`frame_correction`: (raw − background) / flat_field / power,
+        float32 (P, T), on the linear time axis (see :class:`FrameCorrection`)."""
         if not 0 <= i < self.setup.n_positions:
             raise InvalidParameterError(f"position {i} is outside 0..{self.setup.n_positions - 1}")
-        img = np.asarray(self.images[i], dtype=np.float32).copy()
-        if self.background is not None:
-            img -= self.background
-        if self.flat_field is not None:
-            img /= self.flat_field
-        power = float(self.power[i])
-        if power > 0 and np.isfinite(power):
-            img /= np.float32(power)
-        if resample_time_axis and self.time_axis_s is not None:
-            img = resample_to_linear_axis(img, self.time_axis_s, self.setup.window.bin_centres_s())
-        return img
+        return self.frame_correction.apply(self.images[i], self.power[i], resample_time_axis=resample_time_axis)
 
     def corrected_images(self, *, resample_time_axis: bool = True) -> np.ndarray:
         """All positions corrected (see :meth:`corrected_image`), float32 (N, P, T); unacquired are 0."""
         out = np.zeros(self.images.shape, dtype=np.float32)
+        correction = self.frame_correction
         for i in np.flatnonzero(self.acquired):
-            out[i] = self.corrected_image(int(i), resample_time_axis=resample_time_axis)
+            out[i] = correction.apply(self.images[i], self.power[i], resample_time_axis=resample_time_axis)
         return out
+
+
+@dataclass(frozen=True, eq=False)
+class FrameCorrection:
+    """How a recorded frame becomes a corrected one: the scan file's ``/calibration`` applied on read.
+
+    The one implementation of the correction, used by :meth:`Scan.corrected_image` (every reconstruction of a
+    file) and by the sequencer for the frames it hands to the live reconstruction, built there from the very
+    file it writes, so that a live and a final reconstruction of the same frames see the same numbers.
+
+    ``background`` (P, T) counts (the dark frame) and ``flat_field`` (P, T) (relative gain of the streak tube
+    per pixel and bin) may be None; ``time_axis_s`` (T,) s is the centre time of each recorded row when the
+    camera's sweep is not linear (None: the rows are already the linear bins), and ``linear_centres_s`` (T,) s
+    the centres of the linear bins of the scan's time window, onto which such rows are resampled.
+    """
+
+    background: np.ndarray | None
+    flat_field: np.ndarray | None
+    time_axis_s: np.ndarray | None
+    linear_centres_s: np.ndarray
+
+    def apply(self, raw: np.ndarray, power: float, *, resample_time_axis: bool = True) -> np.ndarray:
+        """(raw − background) / flat_field / power in float32, in that order, (P, T); then resampled onto the
+        linear time axis (unless ``resample_time_axis`` is False). A power that is not a positive finite number
+        (an unacquired position) is not divided out. Jitter is not applied here: it is a time offset, applied
+        with sub-bin accuracy by the reconstruction. ``raw`` is never modified."""
+        img = np.array(raw, dtype=np.float32)
+        if self.background is not None:
+            img -= self.background
+        if self.flat_field is not None:
+            img /= self.flat_field
+        power = float(power)
+        if power > 0 and np.isfinite(power):
+            img /= np.float32(power)
+        if resample_time_axis and self.time_axis_s is not None:
+            img = resample_to_linear_axis(img, self.time_axis_s, self.linear_centres_s)
+        return img
 
 
 def resample_to_linear_axis(img: np.ndarray, axis_s: np.ndarray, linear_s: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import nlos_lab
 from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
-from nlos_lab.geometry import Setup, default_setup, fit_time_window
+from nlos_lab.geometry import DEFAULT_POSITIONS, DEFAULT_SEED, Setup, default_setup, fit_time_window
 from nlos_lab.noise import NoiseModel, calibration_spot_image
 from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, Scan
 from nlos_lab.scenes import Scene, make_scene
@@ -40,8 +40,8 @@ def default_calibration_spot(setup: Setup, counts: float, bin_index: float = 20.
                            wall_point=tuple(float(x) for x in setup.wall_pixels[pixel]))
 
 
-def simulate_scan(scene: Scene | str, setup: Setup | None = None, n_positions: int = 60, seed: int = 0,
-                  noise: NoiseModel | None = None, fit_window: bool = True,
+def simulate_scan(scene: Scene | str, setup: Setup | None = None, n_positions: int = DEFAULT_POSITIONS,
+                  seed: int = DEFAULT_SEED, noise: NoiseModel | None = None, fit_window: bool = True,
                   progress: Callable[[int, int], None] | None = None) -> Scan:
     """Render ``scene`` on ``setup`` (default: the paper's bench with ``n_positions`` spots) and record it.
 

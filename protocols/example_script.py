@@ -6,7 +6,7 @@ Run it from the repository root:  .venv/bin/python protocols/example_script.py
 from pathlib import Path
 from tempfile import mkdtemp
 
-from nlos_lab.app.scripting import open_bench, run_protocol
+from nlos_lab.app.scripting import SimRigSpec, open_bench, run_protocol
 
 
 def log(event):
@@ -16,7 +16,7 @@ def log(event):
 
 def main():
     out = Path(mkdtemp(prefix="nlos-example-")) / "preview.h5"
-    with open_bench(sim=True, scene="patch", seed=1) as bench:
+    with open_bench(SimRigSpec(scene="patch", seed=1)) as bench:
         result = run_protocol("preview", bench, out, on_event=log)
     print(f"{result.outcome.state}: {int(result.scan.acquired.sum())} positions in {out}")
     print(f"jitter rms {result.scan.jitter_s.std() * 1e12:.2f} ps")

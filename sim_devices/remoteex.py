@@ -48,6 +48,7 @@ import numpy as np
 from nlos_lab.sim_devices.sc1 import FrameContext, ramp_pattern
 
 from nlos_lab.acquisition.limits import REMOTEEX_LIMITS
+from nlos_lab.geometry import DEFAULT_BINS, DEFAULT_PIXELS
 
 READOUT_S = 0.040
 SWEEP_NONLINEARITY = 0.025
@@ -103,7 +104,8 @@ class RemoteExFaults:
 class SimRemoteEx:
     """HPD-TA with a streak camera, served over RemoteEx; ``start()`` binds the two ports."""
 
-    def __init__(self, *, width: int = 672, height: int = 512, serial: str = "C5680-SIM01", model: str = "C5680",
+    def __init__(self, *, width: int = DEFAULT_PIXELS, height: int = DEFAULT_BINS, serial: str = "C5680-SIM01",
+                 model: str = "C5680",
                  version: str = "9.5.0 pf3 (sim)", image_source: Callable[[FrameContext], np.ndarray] | None = None,
                  realistic_timing: bool = False, app_running: bool = True, time_ranges=TIME_RANGES,
                  gain_max: int = int(REMOTEEX_LIMITS["mcp_gain"].maximum), host: str = "127.0.0.1", port: int = 0,

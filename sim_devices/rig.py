@@ -38,7 +38,17 @@ from nlos_lab.sim_devices.usb_backend import SimUSBBackend
 
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.forward import render_expected
-from nlos_lab.geometry import C_M_PER_S, Setup, TimeWindow, default_setup, fit_time_window
+from nlos_lab.geometry import (
+    C_M_PER_S,
+    DEFAULT_BINS,
+    DEFAULT_PIXELS,
+    DEFAULT_SCENE,
+    DEFAULT_SEED,
+    Setup,
+    TimeWindow,
+    default_setup,
+    fit_time_window,
+)
 from nlos_lab.noise import NoiseModel, calibration_spot_image
 from nlos_lab.scenes import Scene, make_scene
 from nlos_lab.simulate import default_calibration_spot
@@ -71,9 +81,10 @@ class _Shift:
 class Rig:
     """The simulated bench. ``rig.camera`` is the SC-1 firmware; ``rig.usb_backend()`` its pyusb bus."""
 
-    def __init__(self, scene: Scene | str = "patch", setup: Setup | None = None, *,
+    def __init__(self, scene: Scene | str = DEFAULT_SCENE, setup: Setup | None = None, *,
                  spot_source: Callable[[], object] | None = None, noise: NoiseModel | None = None,
-                 seed: int = 0, n_pixels: int = 672, n_bins: int = 512, camera_serial: str = "SC1SIM0001",
+                 seed: int = DEFAULT_SEED, n_pixels: int = DEFAULT_PIXELS, n_bins: int = DEFAULT_BINS,
+                 camera_serial: str = "SC1SIM0001",
                  realistic_timing: bool = False, fit_window: bool = True, time_origin_s: float | None = None,
                  cache_size: int = 128):
         self.scene = make_scene(scene) if isinstance(scene, str) else scene

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlos_lab.acquisition.limits import SC1_LIMITS
+from nlos_lab.geometry import DEFAULT_BINS, DEFAULT_PIXELS
 
 VENDOR_ID = 0x1209
 PRODUCT_ID = 0x5C01
@@ -153,7 +154,7 @@ class _Acquisition:
 class SC1Firmware:
     """One simulated SC-1 on a simulated USB bus (attach/detach with :meth:`unplug` / :meth:`replug`)."""
 
-    def __init__(self, serial: str = "SC1SIM0001", *, width: int = 672, height: int = 512,
+    def __init__(self, serial: str = "SC1SIM0001", *, width: int = DEFAULT_PIXELS, height: int = DEFAULT_BINS,
                  image_source: Callable[[FrameContext], np.ndarray] | None = None,
                  realistic_timing: bool = False, vendor_id: int = VENDOR_ID, product_id: int = PRODUCT_ID,
                  firmware_version: str = "1.0-sim", bus: int = 1, address: int = 5,

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from nlos_lab.app.cli import main
+from nlos_lab.app.cli_reconstruct import parse_args, run
 from nlos_lab.geometry import default_setup, fit_time_window
 from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import read_reconstruction
-from nlos_lab.reconstruct.cli import parse_args, run
 from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 POINT = np.array([[0.005, -0.004, 0.25]])
@@ -53,9 +53,9 @@ def test_the_largest_seed_is_accepted_and_recorded(tmp_path):
 def test_simulate_refuses_positions_whose_images_exceed_the_memory(tmp_path, capsys, monkeypatch):
     """100 000 positions of 672 x 512 16-bit counts are 68.8 GB: with 8 GB available, refused with the
     estimate and the number that fits, before rendering."""
-    import nlos_lab.reconstruct.memory as memory
+    import nlos_lab.io.system_memory as system_memory
 
-    monkeypatch.setattr(memory, "available_bytes", lambda: 8_000_000_000)
+    monkeypatch.setattr(system_memory, "available_bytes", lambda: 8_000_000_000)
     out = tmp_path / "big.h5"
     assert main(["simulate", "--scene", "point", "--positions", "100000", "--out", str(out)]) == 2
     line = _one_error_line(capsys)
@@ -81,11 +81,13 @@ def point_scan_path(tmp_path_factory):
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--downsample", "1000"], "--downsample 1000 leaves 0 time bins of 512 and 0 pixel groups of 64; a reconstruction "
-                               "needs at least 32 time bins and 8 pixel groups: at most 8 for this scan"),
+    (["--downsample", "1000"], "downsampling by 1000 (--downsample) leaves 0 time bins of 512 and 0 pixel groups "
+                               "of 64; a reconstruction needs at least 32 time bins and 8 pixel groups: at most 8 for "
+                               "this scan"),
     (["--downsample", "9"], "at most 8 for this scan"),
-    (["--box", "-0.02", "0.02", "-0.02", "0.02", "-0.1", "0.05"], "--box Z0 = -0.1 m is at or behind the relay wall"),
-    (["--box", "-0.02", "0.02", "-0.02", "0.02", "0", "0.05"], "--box Z0 = 0.0 m is at or behind the relay wall"),
+    (["--box", "-0.02", "0.02", "-0.02", "0.02", "-0.1", "0.05"],
+     "box Z0 = -0.1 m (--box) is at or behind the relay wall"),
+    (["--box", "-0.02", "0.02", "-0.02", "0.02", "0", "0.05"], "box Z0 = 0.0 m (--box) is at or behind the relay wall"),
 ])
 def test_reconstruct_refuses_settings_that_cannot_give_a_true_surface(point_scan_path, tmp_path, capsys, extra,
                                                                       message):
@@ -98,7 +100,7 @@ def test_reconstruct_refuses_settings_that_cannot_give_a_true_surface(point_scan
 def test_reconstruct_checks_the_output_folder_before_reading_the_scan(point_scan_path, tmp_path, capsys):
     out = tmp_path / "missing" / "r.h5"
     assert run(parse_args([str(point_scan_path), "--out", str(out), "--box", *BOX])) == 2
-    assert f"the folder of --out ({tmp_path / 'missing'}) does not exist" in _one_error_line(capsys)
+    assert f"the folder of r.h5 ({tmp_path / 'missing'}) does not exist" in _one_error_line(capsys)
 
 
 def test_reconstruct_refuses_to_overwrite_unless_asked(point_scan_path, tmp_path, capsys):

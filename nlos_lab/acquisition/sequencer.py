@@ -53,9 +53,9 @@ from nlos_lab.errors import (
     ProtocolFileError,
     SequencerError,
 )
-from nlos_lab.geometry import Setup, TimeWindow
+from nlos_lab.geometry import DEFAULT_SCENE, DEFAULT_SEED, Setup, TimeWindow
 from nlos_lab.io.scanfile import ScanWriter
-from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, GroundTruth, resample_to_linear_axis
+from nlos_lab.scan import EVENT_DTYPE, CalibrationSpot, FrameCorrection, GroundTruth
 
 log = logging.getLogger(__name__)
 
@@ -162,9 +162,9 @@ class ResumeInfo:
         predate the recorded provenance fall back to the ground truth's scene, the stored seed (else 0) and
         the rig's defaults; the geometry check of the resume still refuses a rig that differs."""
         rec = self.provenance
-        scene = rec.get("simulation_scene") or self.ground_truth_scene or self.protocol.scene or "patch"
+        scene = rec.get("simulation_scene") or self.ground_truth_scene or self.protocol.scene or DEFAULT_SCENE
         rig = rec.get("simulation_rig", {})
-        return {"scene": scene, "seed": int(rec.get("simulation_seed", 0)),
+        return {"scene": scene, "seed": int(rec.get("simulation_seed", DEFAULT_SEED)),
                 "n_pixels": int(rig.get("n_pixels", self.geometry["n_pixels"])),
                 "n_bins": int(rig.get("n_bins", self.geometry["n_bins"])), "noise": rig.get("noise")}
 
@@ -366,6 +366,8 @@ class ScanRunner:
         self._written = 0
         self.setup: Setup | None = None
         self.time_axis_s: np.ndarray | None = None
+        self.frame_correction: FrameCorrection | None = None
+        """The scan file's correction of its frames (set when the file is created or re-opened)."""
 
     @property
     def file_broken(self) -> bool:
@@ -414,12 +416,12 @@ class ScanRunner:
             self.on_event(ev)
 
     def corrected_frame(self, image: np.ndarray, power: float) -> np.ndarray:
-        """A recorded frame corrected as the scan file's reader does: dark level, power, time axis."""
-        img = np.asarray(image, dtype=np.float32)
-        if self.bench.dark_counts_per_bin is not None:
-            img = img - np.float32(self.bench.dark_counts_per_bin)
-        img = img / np.float32(power)
-        return resample_to_linear_axis(img, self.time_axis_s, self.setup.window.bin_centres_s())
+        """A recorded frame corrected exactly as the scan file's reader corrects it
+        (:meth:`nlos_lab.scan.Scan.corrected_image`: background, flat field, power, time axis), with the
+        calibration of the file being written (on a resume, the one it was started with)."""
+        if self.frame_correction is None:
+            raise SequencerError("frames are corrected once the scan has started (its file holds the calibration)")
+        return self.frame_correction.apply(image, power)
 
     # the run --------------------------------------------------------------------------------------------
     def run(self) -> ScanOutcome:
@@ -492,6 +494,7 @@ class ScanRunner:
                     (self.setup.n_pixels, self.setup.n_bins), bench.dark_counts_per_bin, np.float32),
                 time_axis_s=self.time_axis_s, ground_truth=bench.ground_truth,
                 attrs={**bench.provenance, **_device_identities(bench), **self.file_attrs})
+        self.frame_correction = self._writer.frame_correction()
 
     def _shutdown(self) -> None:
         try:

@@ -19,7 +19,7 @@ EXIT_DEFECTS = 2
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "bench", help="write a bench description template (init) or name every defect of one (check)",
+        "bench",
         description="Bench description files (TOML) hold what a real bench's devices cannot tell: the laser and "
                     "camera origins, the wall points the camera pixels see, the time origin and the calibration "
                     "spot, in metres and seconds, world frame (wall z = 0, +z away from the wall). "

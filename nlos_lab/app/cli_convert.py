@@ -20,8 +20,7 @@ IMG_SET = "HPD-TA .img set"
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "convert", help="convert a y-tal HDF5 capture or a MATLAB capture (.mat) to an nlos-lab scan file, or a scan "
-                        "file to y-tal",
+        "convert",
         description="Convert between the y-tal / Z-NLOS HDF5 capture layout (H, H_format, laser_grid_xyz, "
                     "sensor_grid_xyz, delta_t and t_start in metres of optical path, ...) and the nlos-lab scan "
                     "file. The direction follows IN: a scan file becomes a y-tal capture, a y-tal capture a scan "

@@ -12,7 +12,7 @@ from nlos_lab.errors import NlosLabError
 
 
 def register(sub) -> None:
-    dev = sub.add_parser("devices", help="talk to the devices (probe: connect, print identity and status)")
+    dev = sub.add_parser("devices", description="Talk to the devices by their addresses, one at a time.")
     dsub = dev.add_subparsers(dest="devices_command", metavar="ACTION")
     dsub.required = True
     probe = dsub.add_parser("probe", help="connect, print identity and status, disconnect",
@@ -27,10 +27,15 @@ def register(sub) -> None:
                        help="reach the simulated SC-1 of `nlos-lab sim-devices` (default: $NLOS_SC1_SIM; "
                             "unset: real USB)")
     probe.set_defaults(func=_run_probe)
-    sim = sub.add_parser("sim-devices", help="run the simulated rig (GD-2 on a pty and TCP, SC-1 on a TCP bridge) "
-                                             "until Ctrl-C")
+
+
+def register_sim_devices(sub) -> None:
     from nlos_lab.sim_devices import run_rig
 
+    sim = sub.add_parser("sim-devices", description="Run the simulated rig as its own process until Ctrl-C: the GD-2 "
+                                                     "on a pseudo-terminal and TCP, the SC-1 on a TCP bridge, a "
+                                                     "Hamamatsu streak system behind a RemoteEx server; it prints "
+                                                     "where the other commands reach each device.")
     run_rig.add_arguments(sim)
     sim.set_defaults(func=run_rig.run)
 

@@ -13,8 +13,9 @@ import sys
 import threading
 from pathlib import Path
 
-from nlos_lab.cli_checks import seed_arg
+from nlos_lab.cli_checks import add_realistic_timing_argument, add_seed_argument
 from nlos_lab.errors import NlosLabError
+from nlos_lab.geometry import DEFAULT_SCENE, DEFAULT_SEED
 
 EXIT_PAUSED = 3
 EXIT_ABORTED = 4
@@ -22,7 +23,7 @@ EXIT_ABORTED = 4
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "scan", help="run a scan protocol and write a crash-safe scan file",
+        "scan",
         description="Run a scan protocol (protocols/*.toml or a shipped name such as paper-60, preview, "
                     "letters-depth): calibration spot checked after every position, each accepted position "
                     "flushed to the HDF5 file before the next move. A killed or paused scan leaves a valid "
@@ -47,12 +48,9 @@ def register(sub) -> None:
                    help="real bench: its description (origins, wall pixels in metres, time origin in s, calibration "
                         "spot); `nlos-lab sim-devices --write-bench FILE` writes the simulated rig's")
     p.add_argument("--out", type=Path, help="scan file to write (default: the protocol's [output] path)")
-    p.add_argument("--seed", type=seed_arg, default=None,
-                   help="seed of the simulated rig's noise, jitter and power drift, an integer 0 ... 2**63-1 "
-                        "(default 0; --resume uses the seed recorded in the file and refuses another)")
-    p.add_argument("--realistic-timing", action="store_true",
-                   help="simulated rig only: take the devices' real time (galvo settle, exposure x frames summed, "
-                        "~40 ms readout) instead of answering at once")
+    add_seed_argument(p, default=None, default_help=f"default {DEFAULT_SEED}; --resume uses the seed recorded in the "
+                                                    "file and refuses another")
+    add_realistic_timing_argument(p)
     p.set_defaults(func=run)
 
 
@@ -82,7 +80,7 @@ def run(args) -> int:
         if args.sim and not info.simulated:
             raise NlosLabError(f"{out} was recorded on a real bench; finishing it on the simulated rig (--sim) would "
                                "mix simulated and measured positions in one file")
-        seed = info.sim_settings()["seed"] if info.simulated else 0
+        seed = info.sim_settings()["seed"] if info.simulated else DEFAULT_SEED
         if args.seed is not None and args.seed != seed:
             raise NlosLabError(f"--seed {args.seed} conflicts with the seed {seed} that {out} was started with; leave "
                                "--seed out to finish it with the recorded one")
@@ -99,7 +97,7 @@ def run(args) -> int:
             raise NlosLabError(f"{out} already exists; refusing to overwrite a scan (use --resume {out} to finish it)")
         if not out.parent.exists():
             raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
-        seed = 0 if args.seed is None else args.seed
+        seed = DEFAULT_SEED if args.seed is None else args.seed
     return _scan(args, protocol, out, seed, info)
 
 
@@ -254,10 +252,13 @@ def stop_on_signals(stop):
 
 
 def _open(args, protocol, seed, info):
-    from nlos_lab.app.bench import open_bench
+    from nlos_lab.app.bench import RealBenchSpec, ResumedRigSpec, SimRigSpec, open_bench
 
-    if args.sim:   # on --resume exactly the rig the file was started on: scene, seed, pixels, bins, noise
-        return open_bench(sim=True, resume=info, scene=protocol.scene or "patch", seed=seed,
-                          realistic_timing=args.realistic_timing)
+    if args.sim and info is not None:   # exactly the rig the file was started on: scene, seed, pixels, bins, noise
+        return open_bench(ResumedRigSpec(info.path, realistic_timing=args.realistic_timing))
+    if args.sim:
+        return open_bench(SimRigSpec(protocol.scene or DEFAULT_SCENE, seed=seed,
+                                     realistic_timing=args.realistic_timing))
     # the camera over --camera-sim, else $NLOS_SC1_SIM, else real USB; the geometry from --bench
-    return open_bench(galvo=args.galvo, camera=args.camera, camera_sim=args.camera_sim, bench_file=args.bench)
+    return open_bench(RealBenchSpec(galvo=args.galvo, camera=args.camera, camera_sim=args.camera_sim,
+                                    bench_file=args.bench))

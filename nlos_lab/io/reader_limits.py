@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from nlos_lab.errors import NlosLabError
+from nlos_lab.io import system_memory
 
 TIME_BIN_S = (1e-15, 1e-6)
 """Bin width: from 1 fs (ten times finer than the fastest streak cameras' ~100 fs resolution) to 1 µs
@@ -108,21 +109,9 @@ def check_sizes(error: type[NlosLabError], n: int, p: int, t: int, *, origin: st
                     f"{MAX_SAMPLES:,} a reader accepts")
 
 
-def available_memory_bytes() -> int | None:
-    """Memory the OS says is available now (Linux MemAvailable), None where it cannot tell."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
 def check_memory_for(error: type[NlosLabError], what: str, n_bytes: int, *, origin: str | None = None) -> None:
     """Refuse reading ``n_bytes`` when that is more than half the memory available now."""
-    avail = available_memory_bytes()
+    avail = system_memory.available_bytes()
     if avail is not None and n_bytes > avail // 2:
         raise error(f"{_name(what, origin)} would need {n_bytes / 2**30:.1f} GiB to read, more than half the "
                     f"{avail / 2**30:.1f} GiB of memory available")

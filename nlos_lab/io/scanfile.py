@@ -13,8 +13,6 @@ injected values; ``/streak`` attribute ``fwhm_s`` the camera's time response.
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 
 import h5py
@@ -32,7 +30,7 @@ from nlos_lab.errors import (
 from nlos_lab.geometry import DEFAULT_FWHM_S, Setup, TimeWindow
 from nlos_lab.io import h5items as H
 from nlos_lab.io import reader_limits as L
-from nlos_lab.scan import EVENT_DTYPE, LAYOUTS, CalibrationSpot, GroundTruth, Scan
+from nlos_lab.scan import EVENT_DTYPE, LAYOUTS, CalibrationSpot, FrameCorrection, GroundTruth, Scan
 
 FORMAT = "nlos-lab-scan"
 _UNCLOSABLE: list = []      # handles of files whose write was refused (see ScanWriter.close)
@@ -208,6 +206,20 @@ class ScanWriter:
     def protocol(self) -> str:
         return _str_attr(self._h5.attrs.get("protocol", ""))
 
+    def frame_correction(self) -> FrameCorrection:
+        """The correction a reader of this file applies to its frames (:attr:`Scan.frame_correction` of the
+        file read back): the file's own background, flat field and time axis, so that frames corrected while
+        they are written (the live reconstruction) equal those of the finished file."""
+        h5 = self._h5
+        window = TimeWindow(float(h5["streak/time_start"][()]), float(h5["streak/time_bin"][()]),
+                            int(h5["streak/images"].shape[2]))
+
+        def optional(name: str):        # as the reader holds them: float64
+            return np.asarray(h5[name][()], dtype=np.float64) if name in h5 else None
+
+        return FrameCorrection(optional("calibration/background"), optional("calibration/flat_field"),
+                               optional("streak/time_axis"), window.bin_centres_s())
+
     def write_position(self, i: int, image: np.ndarray, *, jitter_s: float = 0.0, power: float = 1.0) -> None:
         """Store position ``i`` (raw counts, (P, T)), mark it acquired and flush to disk."""
         ds = self._h5["streak/images"]
@@ -349,14 +361,6 @@ def _need(h5: h5py.File, path: str):
         if units != _UNITS[path]:
             raise MalformedItemError(f"{path} has units={units[:40]!r}, expected {_UNITS[path]!r}")
     return item
-
-
-def _finite(path: str, arr: np.ndarray, shape: tuple | None = None) -> np.ndarray:
-    if shape is not None and arr.shape != shape:
-        raise MalformedItemError(f"{path} has shape {arr.shape}, expected {shape}")
-    if not np.all(np.isfinite(arr)):
-        raise MalformedItemError(f"{path} contains non-finite values (NaN or Inf)")
-    return arr
 
 
 def check_hdf5_file(path, what: str = "scan file") -> Path:
@@ -618,19 +622,3 @@ def _read_scan(h5, path) -> Scan:
                 calibration_spot=spot, ground_truth=gt, protocol=H.attr_text(root, "protocol"),
                 created=H.attr_text(root, "created"), software_version=H.attr_text(root, "software_version"),
                 layout=layout)
-
-
-def scan_summary(scan: Scan) -> dict:
-    """A small JSON-able description of a scan (used by the CLI)."""
-    s = scan.setup
-    return {
-        "positions": s.n_positions, "acquired": int(scan.acquired.sum()), "pixels": s.n_pixels,
-        "bins": s.n_bins, "time_start_s": s.time_start_s, "time_bin_s": s.time_bin_s,
-        "scene": scan.ground_truth.scene if scan.ground_truth else None,
-        "max_counts": int(scan.images.max()) if scan.images.size else 0,
-        "jitter_rms_s": float(math.sqrt(np.mean(scan.jitter_s**2))) if len(scan.jitter_s) else 0.0,
-    }
-
-
-def dumps_summary(scan: Scan) -> str:
-    return json.dumps(scan_summary(scan))

@@ -24,10 +24,11 @@ or else the system's available memory (``MemAvailable`` of /proc/meminfo) — an
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 from nlos_lab.errors import MemoryBudgetError
+from nlos_lab.io import system_memory
+from nlos_lab.io.system_memory import available_bytes  # noqa: F401 - the budget's default, named here too
 from nlos_lab.reconstruct.kernels.layouts import time_major_rows, time_major_stride
 from nlos_lab.reconstruct.kernels.selection import kernel_layout
 from nlos_lab.reconstruct.kernels.window import window_row
@@ -90,26 +91,11 @@ def pass_estimate(n_voxels: int, *, n_positions: int, n_pixels: int, n_bins: int
     })
 
 
-def available_bytes() -> int | None:
-    """``MemAvailable`` of /proc/meminfo in bytes (None where there is none)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
 def budget_bytes(params) -> tuple[int | None, str]:
     """The budget to compare with, and where it comes from."""
     if getattr(params, "memory_budget_bytes", None) is not None:
         return int(params.memory_budget_bytes), "the configured memory budget"
-    return available_bytes(), "the memory available (MemAvailable)"
+    return system_memory.available_bytes(), "the memory available (MemAvailable)"
 
 
 def check_fits(estimate: MemoryEstimate, params, label: str, grid_shape, voxel_size_m: float) -> None:
