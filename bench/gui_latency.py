@@ -83,9 +83,8 @@ def stats_ms(lateness_s: np.ndarray) -> dict:
 
 
 def measure(args) -> tuple[list[dict], list[dict], dict]:
-    from nlos_lab.ui.app import make_window
-
     from nlos_lab.acquisition.protocols import load_protocol
+    from nlos_lab.app.cli_gui import make_window
 
     QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     protocol = load_protocol(args.protocol)

@@ -1,4 +1,5 @@
-"""Shared test configuration: Qt runs offscreen, hardware tests only on request."""
+"""Shared test configuration (Qt runs offscreen, hardware tests only on request) and the fixtures several test
+files use."""
 
 import os
 
@@ -25,13 +26,23 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture()
 def window(qtbot, tmp_path):
     """The bench window, shown offscreen (GUI tests); Qt is imported only by the tests that use it."""
-    from nlos_lab.ui.app import make_window
+    from nlos_lab.app.cli_gui import make_window  # wired as `nlos-lab gui` wires it
 
     win = make_window(output_dir=tmp_path, refresh_ms=40)
     qtbot.addWidget(win)
     win.show()
     yield win
     win.close()
+
+
+@pytest.fixture()
+def bench():
+    """The simulated bench on the patch scene (seed 3), real drivers on simulated devices, closed after the test
+    (files that test other benches define their own ``bench``)."""
+    from nlos_lab.app.bench import open_sim_bench
+
+    with open_sim_bench("patch", seed=3) as sim_bench:
+        yield sim_bench
 
 
 def _kernels():

@@ -10,41 +10,19 @@ import threading
 import h5py
 import numpy as np
 import pytest
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.events import DeviceRole, EventKind, PauseCause, RejectReason, ScanEvent, ScanState
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import ScanRunner
-from nlos_lab.app.bench import open_sim_bench
 from nlos_lab.errors import InvalidParameterError
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "events"
-[scan]
-pattern = "lines"
-positions = {n}
-lines = 2
-[camera]
-time_range_s = 1e-9
-frames_summed = 1
-[calibration]
-jitter_tolerance_s = 10e-12
-power_tolerance = {ptol}
-spot_shift_tolerance_px = 1.5
-max_retakes = {retakes}
-[simulation]
-scene = "patch"
-"""
-
 
 def protocol(n=4, ptol=0.2, retakes=2):
-    return parse_protocol(PROTOCOL.format(n=n, ptol=ptol, retakes=retakes))
-
-
-@pytest.fixture()
-def bench():
-    with open_sim_bench("patch", seed=3) as b:
-        yield b
+    return parse_protocol(protocol_text("events", positions=n, camera={"time_range_s": 1e-9, "frames_summed": 1},
+                                        calibration={"jitter_tolerance_s": 10e-12, "power_tolerance": ptol,
+                                                     "spot_shift_tolerance_px": 1.5, "max_retakes": retakes}))
 
 
 def recorded(path) -> list[tuple]:

@@ -3,9 +3,9 @@ simulated devices), pause/resume/abort, faults and errors shown in the window, t
 
 import numpy as np
 import pytest
-from nlos_lab.ui.app import make_window
-from tiny_protocol import tiny_protocol
+from protocol_texts import tiny_protocol
 
+from nlos_lab.app.cli_gui import make_window
 from nlos_lab.io.scanfile import read_scan
 
 pytest.importorskip("pytestqt")
@@ -82,7 +82,7 @@ def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtb
     qtbot.wait(300)                       # paused: nothing is acquired meanwhile
     assert window.calibration.count("accepted") == at_pause < 16
     rp.resume_btn.click()
-    qtbot.waitUntil(lambda: window._done >= at_pause + 2, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: window.scan.done >= at_pause + 2, timeout=WAIT_MS)
     rp.pause_btn.click()
     qtbot.waitUntil(lambda: rp.state == "paused", timeout=WAIT_MS)
     rp.abort_btn.click()
@@ -196,7 +196,7 @@ def test_closing_the_window_mid_scan_keeps_the_recorded_positions(qtbot, tmp_pat
     win.show()
     ready(qtbot, win, tmp_path, n=8, settle_ms=60)
     win.run_panel.start_btn.click()
-    qtbot.waitUntil(lambda: win._done >= 1, timeout=WAIT_MS)
+    qtbot.waitUntil(lambda: win.scan.done >= 1, timeout=WAIT_MS)
     win.close()                           # aborts between positions, waits for the scan thread, closes devices
     assert not win.session.scan_running and win.session.bench is None
     scan = read_scan(tmp_path / "tiny.h5")
@@ -220,8 +220,7 @@ def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_p
     `nlos-lab scan --sim` would; a --scene that contradicts the protocol's is refused before any window."""
     import argparse
 
-    from nlos_lab.ui.cli import add_arguments
-
+    from nlos_lab.app.cli_gui import add_arguments
     from nlos_lab.errors import NlosLabError
 
     parser = argparse.ArgumentParser()
@@ -241,7 +240,8 @@ def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_p
 
 
 def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
-    """``nlos_lab.ui.app.main`` in its own process (its own QApplication): on the simulated rig, closed after 1.5 s."""
+    """``nlos_lab.app.cli_gui.main`` (the wired ``nlos_lab.ui.app.main``) in its own process (its own
+    QApplication): on the simulated rig, closed after 1.5 s."""
     import os
     import subprocess
     import sys
@@ -250,7 +250,7 @@ def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
     root = Path(__file__).resolve().parents[1]
     code = ("import sys\n"
             "from PySide6 import QtCore, QtWidgets\n"
-            "from nlos_lab.ui.app import main\n"
+            "from nlos_lab.app.cli_gui import main\n"
             "app = QtWidgets.QApplication([])\n"
             "QtCore.QTimer.singleShot(1500, lambda: [w.close() for w in app.topLevelWidgets()])\n"
             "sys.exit(main(sim=True))\n")
@@ -306,8 +306,7 @@ def test_the_gui_command_without_a_display_says_what_to_do(monkeypatch):
     import argparse
     import sys
 
-    from nlos_lab.ui.cli import add_arguments, run
-
+    from nlos_lab.app.cli_gui import add_arguments, run
     from nlos_lab.errors import NlosLabError
 
     if not sys.platform.startswith("linux"):

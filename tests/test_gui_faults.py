@@ -7,8 +7,8 @@ import re
 
 import numpy as np
 import pytest
+from protocol_texts import tiny_protocol
 from PySide6 import QtCore
-from tiny_protocol import tiny_protocol
 
 from nlos_lab.acquisition.events import EventKind
 from nlos_lab.io.scanfile import read_scan

@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from nlos_lab.ui.world_frame import world_views
+from nlos_lab.ui.world_frame import MAX_VIEW_VOXELS, volume_pitch_m
 
 from nlos_lab.io.scanfile import read_scan, write_scan
 from nlos_lab.reconstruct import preset, reconstruct, write_reconstruction
+from nlos_lab.reconstruct.world_views import depth_image, max_projections
 from nlos_lab.scenes import make_scene
 from nlos_lab.simulate import simulate_scan
 
@@ -47,13 +48,15 @@ def test_open_a_reconstruction_file_shows_its_stages_and_its_source_scan(qtbot, 
     assert window.open_file(path, "reconstruction")
     qtbot.waitUntil(lambda: window.banner.title_is("Reconstruction file opened"), timeout=WAIT_MS)
     qtbot.waitUntil(lambda: window.recon.renders > 0, timeout=WAIT_MS)
-    # the views show the file's stages resampled into the world frame, depth in mm
-    world = world_views(recon.grid, recon.filtered, recon.confidence, recon.depth_map)
-    np.testing.assert_allclose(window.recon.items["filtered"].image, world.filtered_max, equal_nan=True, rtol=1e-6)
-    np.testing.assert_allclose(window.recon.items["confidence"].image, world.confidence_max, equal_nan=True,
-                               rtol=1e-6)
+    # the views show the file's stages resampled into the world frame (as the figures resample them, [x, y]
+    # for pyqtgraph), depth in mm
+    pitch = volume_pitch_m(recon.grid)
+    for name, volume in (("filtered", recon.filtered), ("confidence", recon.confidence)):
+        expected = max_projections(volume, recon.grid, pitch, MAX_VIEW_VOXELS)["xy"].data.T
+        np.testing.assert_allclose(window.recon.items[name].image, expected, equal_nan=True, rtol=1e-6)
     shown_mm = window.recon.items["depth"].image
-    np.testing.assert_allclose(shown_mm, world.depth_m * 1e3, equal_nan=True, rtol=1e-6)
+    np.testing.assert_allclose(shown_mm, depth_image(recon.depth_map, recon.grid).data.T * 1e3, equal_nan=True,
+                               rtol=1e-6)
     # every depth drawn is the depth of one of the file's columns (resampling moves columns, not depths)
     columns_mm = recon.depth_map[np.isfinite(recon.depth_map)] * 1e3
     drawn = shown_mm[np.isfinite(shown_mm)]

@@ -4,9 +4,10 @@ remembered in QSettings (a temporary INI file here: the tests never touch the us
 
 import pyqtgraph as pg
 import pytest
-from nlos_lab.ui.app import make_window
 from nlos_lab.ui.settings import ENV_VAR, user_settings
 from PySide6 import QtCore
+
+from nlos_lab.app.cli_gui import make_window
 
 pytest.importorskip("pytestqt")
 
@@ -72,7 +73,7 @@ def test_every_plot_shows_its_axes_whole_inside_the_window(qtbot, window, size):
     qtbot.waitUntil(lambda: "60 positions accepted" in window.calibration.summary.text(), timeout=5000)
     window.resize(*size)
     qtbot.waitUntil(lambda: (window.width(), window.height()) == size and window.layout_settled, timeout=5000)
-    window._size_docks()                       # the default split of a window opened at this size
+    window.size_docks()                        # the default split of a window opened at this size
     for tab in ("recon", "surface3d"):             # the reconstruction and, behind it, the 3D surface
         window.docks[tab].raise_()
         # wait for what is asserted: every plot laid out with its axes inside the window
@@ -122,7 +123,7 @@ def test_layout_and_last_protocol_and_files_are_remembered(qtbot, tmp_path, monk
     qtbot.waitUntil(lambda: abs(again.docks["calibration"].height() - calibration_height) <= 8, timeout=5000)
     assert not again.docks["log"].isVisible() and again.docks["calibration"].isVisible()
     (tmp_path / "scans").mkdir()
-    assert again._dialog_folder("scan") == str(tmp_path / "scans")
+    assert again.files.dialog_folder("scan") == str(tmp_path / "scans")
     again.close()
 
 

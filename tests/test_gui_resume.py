@@ -3,6 +3,7 @@ File → Resume partial scan finishes a partial file with the scene and seed it 
 (offscreen, pytest-qt; real drivers on the simulated rig)."""
 
 import pytest
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import ScanRunner
@@ -11,19 +12,11 @@ from nlos_lab.io.scanfile import read_scan
 pytest.importorskip("pytestqt")
 WAIT_MS = 60_000
 
-PROTOCOL = """
-name = "tiny-{scene}"
-[scan]
-pattern = "lines"
-positions = 6
-lines = 2
-[camera]
-time_range_s = 1e-9
-[output]
-path = "tiny.h5"
-[simulation]
-scene = "{scene}"
-"""
+
+def scene_protocol(scene: str) -> str:
+    """A 6-position protocol whose [simulation] table names ``scene``."""
+    return protocol_text(f"tiny-{scene}", positions=6, scene=scene, camera={"time_range_s": 1e-9},
+                         output={"path": "tiny.h5"})
 
 
 def connected(win):
@@ -34,7 +27,7 @@ def partial_scan(path, scene: str, seed: int, stop_after: int):
     """A scan of ``scene`` with ``seed`` killed (aborted) after ``stop_after`` accepted positions."""
     from nlos_lab.app.bench import open_sim_bench
 
-    protocol = parse_protocol(PROTOCOL.format(scene=scene), origin="test")
+    protocol = parse_protocol(scene_protocol(scene), origin="test")
     with open_sim_bench(scene, seed=seed) as bench:
         runner = ScanRunner(protocol, bench, path, file_attrs={"simulation_seed": seed})
         accepted = []
@@ -55,7 +48,7 @@ def test_loading_a_protocol_that_names_another_scene_reconnects_the_simulated_ri
     qtbot.waitUntil(lambda: connected(window), timeout=WAIT_MS)
     assert window.session.info.scene == "patch"
     proto = tmp_path / "letters.toml"
-    proto.write_text(PROTOCOL.format(scene="letters-iti"))
+    proto.write_text(scene_protocol("letters-iti"))
     assert window.load_protocol(str(proto))
     qtbot.waitUntil(lambda: connected(window) and window.session.info.scene == "letters-iti", timeout=WAIT_MS)
     assert window.devices.scene.currentText() == "letters-iti" and not window.devices.scene.isEnabled()

@@ -21,6 +21,7 @@ from nlos_lab.sim_devices.gd2 import SimGD2
 from nlos_lab.sim_devices.remoteex import SimRemoteEx
 from nlos_lab.sim_devices.rig import Rig
 from nlos_lab.sim_devices.serve import start_galvo_servers
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanRunner
@@ -29,18 +30,7 @@ from nlos_lab.io.benchfile import write_bench_description
 from nlos_lab.io.hpdta_img import ImgFile, import_img_set, read_img, write_img
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "img-roundtrip"
-[scan]
-pattern = "lines"
-positions = 4
-lines = 2
-[camera]
-time_range_s = 1e-9
-trigger_delay_s = 2e-11
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("img-roundtrip", positions=4, camera={"time_range_s": 1e-9, "trigger_delay_s": 2e-11})
 
 
 def _cli(*args):

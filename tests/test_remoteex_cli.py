@@ -9,20 +9,13 @@ import sys
 
 import numpy as np
 import pytest
+from protocol_texts import protocol_text
 from sim_devices_process import running_sim_devices
 
 from nlos_lab.acquisition.sequencer import read_resume_info
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "remoteex-cli"
-[scan]
-pattern = "lines"
-positions = 4
-lines = 2
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("remoteex-cli", positions=4)
 
 
 def _cli(*args, timeout=120):
@@ -61,8 +54,7 @@ def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):
     # 200 ps is a sweep the Hamamatsu unit offers and the SC-1 does not: the protocol is checked against the
     # camera the scan runs on, and the file it writes can still be resumed (its stored protocol is checked
     # against the camera that recorded it)
-    (tmp_path / "fast.toml").write_text(PROTOCOL.replace("[simulation]", "[camera]\ntime_range_s = 0.2e-9\n"
-                                                                          "[simulation]"))
+    (tmp_path / "fast.toml").write_text(protocol_text("remoteex-cli", positions=4, camera={"time_range_s": 0.2e-9}))
     fast = tmp_path / "fast.h5"
     res = _cli("scan", "--protocol", tmp_path / "fast.toml", "--galvo", pty, "--camera", remoteex, "--bench", bench,
                "--out", fast)

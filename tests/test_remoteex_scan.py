@@ -23,6 +23,7 @@ from nlos_lab.sim_devices.gd2 import SimGD2
 from nlos_lab.sim_devices.remoteex import SimRemoteEx, scaling_table_s
 from nlos_lab.sim_devices.rig import Rig
 from nlos_lab.sim_devices.serve import start_galvo_servers
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanRunner
@@ -32,17 +33,7 @@ from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
 from nlos_lab.scan import GroundTruth
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 
-PROTOCOL = """
-name = "letters-remoteex"
-[scan]
-pattern = "lines"
-positions = 30
-lines = 4
-[camera]
-time_range_s = 1e-9
-[simulation]
-scene = "letters-iti"
-"""
+PROTOCOL = protocol_text("letters-remoteex", positions=30, lines=4, scene="letters-iti", camera={"time_range_s": 1e-9})
 
 
 @pytest.fixture(scope="module")

@@ -10,21 +10,11 @@ import time
 import h5py
 import numpy as np
 import pytest
+from protocol_texts import protocol_text
 
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "crash"
-[scan]
-pattern = "lines"
-positions = 10
-lines = 2
-[camera]
-time_range_s = 1e-9
-exposure_s = 0.15
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("crash", positions=10, camera={"time_range_s": 1e-9, "exposure_s": 0.15})
 
 
 def nlos(*args, **kw):

@@ -7,18 +7,11 @@ import subprocess
 import sys
 
 import numpy as np
+from protocol_texts import protocol_text
 
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "full"
-[scan]
-pattern = "lines"
-positions = 12
-lines = 2
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("full", positions=12)
 LIMIT_BYTES = 3 * 2**20      # room for the file's header and ~3 positions of 672 × 512 × 2 bytes
 
 

@@ -7,19 +7,12 @@ import subprocess
 import sys
 
 import pytest
+from protocol_texts import protocol_text
 from sim_devices_process import running_sim_devices
 
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "remote"
-[scan]
-pattern = "lines"
-positions = 4
-lines = 2
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("remote", positions=4)
 
 
 @pytest.fixture()

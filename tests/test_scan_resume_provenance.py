@@ -11,6 +11,7 @@ import shutil
 import numpy as np
 import pytest
 from nlos_lab.drivers.gd2 import GD2Galvo
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import ScanRunner, read_resume_info
@@ -21,15 +22,7 @@ from nlos_lab.geometry import default_setup
 from nlos_lab.io.scanfile import open_scan_file, read_scan, write_scan
 from nlos_lab.simulate import simulate_scan
 
-PROTOCOL = """
-name = "provenance"
-[scan]
-pattern = "lines"
-positions = 6
-lines = 2
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("provenance", positions=6)
 SCENE, SEED, PIXELS = "letters-iti", 3, 336   # the rig's scene differs from the protocol's, as in the demo
 
 
@@ -80,7 +73,7 @@ def test_the_file_records_the_rig_it_was_started_on(partial):
 def test_stopped_scan_resumed_equals_an_uninterrupted_one(files, partial, tmp_path, capsys):
     """Resumed with the matching protocol given again (accepted): the remaining positions are rendered from
     the recorded scene and seed on the recorded 336-pixel rig, so the file is the uninterrupted scan's."""
-    (tmp_path / "same.toml").write_text(PROTOCOL.replace('"provenance"', '"renamed copy"'))
+    (tmp_path / "same.toml").write_text(protocol_text("renamed copy", positions=6))
     assert main(["scan", "--resume", str(partial), "--sim", "--protocol", str(tmp_path / "same.toml")]) == 0
     err = capsys.readouterr().err
     assert f"scene '{SCENE}', seed {SEED}" in err

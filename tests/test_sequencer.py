@@ -9,7 +9,7 @@ import threading
 
 import h5py
 import numpy as np
-import pytest
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.calibration import measure_spot
 from nlos_lab.acquisition.protocols import parse_protocol
@@ -17,32 +17,11 @@ from nlos_lab.acquisition.sequencer import ScanRunner, dry_run
 from nlos_lab.app.bench import open_sim_bench
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "hil"
-[scan]
-pattern = "lines"
-positions = {n}
-lines = 2
-[camera]
-time_range_s = 1e-9
-frames_summed = 1
-[calibration]
-jitter_tolerance_s = {jtol}
-spot_shift_tolerance_px = 1.5
-max_retakes = 3
-[simulation]
-scene = "patch"
-"""
-
 
 def protocol(n=6, jtol=10e-12):
-    return parse_protocol(PROTOCOL.format(n=n, jtol=jtol))
-
-
-@pytest.fixture()
-def bench():
-    with open_sim_bench("patch", seed=3) as b:
-        yield b
+    return parse_protocol(protocol_text("hil", positions=n, camera={"time_range_s": 1e-9, "frames_summed": 1},
+                                        calibration={"jitter_tolerance_s": jtol, "spot_shift_tolerance_px": 1.5,
+                                                     "max_retakes": 3}))
 
 
 def run(bench, path, proto=None, **kw):

@@ -4,6 +4,7 @@ checks → crash-safe file."""
 
 import numpy as np
 import pytest
+from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.protocols import parse_protocol
 from nlos_lab.acquisition.sequencer import ScanRunner
@@ -15,17 +16,7 @@ from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 
 # 30 positions in 4 lines (the default bench pattern), 336 pixels: the size of the reconstruction
 # tests' letters scan, so the same accuracy applies; the camera's 1 ns sweep has 512 rows of ~1.95 ps.
-PROTOCOL = """
-name = "letters-hil"
-[scan]
-pattern = "lines"
-positions = 30
-lines = 4
-[camera]
-time_range_s = 1e-9
-[simulation]
-scene = "letters-iti"
-"""
+PROTOCOL = protocol_text("letters-hil", positions=30, lines=4, scene="letters-iti", camera={"time_range_s": 1e-9})
 
 
 @pytest.fixture(scope="module")

@@ -12,22 +12,13 @@ import time
 import h5py
 import pytest
 from nlos_lab.sim_devices.serve import LINK_DIR_PREFIX, OWNER_FILE, UNOWNED_GRACE_S, remove_stale_link_folders
+from protocol_texts import protocol_text
 from sim_devices_process import start_sim_devices
 
 from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import read_scan
 
-PROTOCOL = """
-name = "leftovers"
-[scan]
-pattern = "lines"
-positions = 6
-lines = 2
-[camera]
-exposure_s = 0.15
-[simulation]
-scene = "patch"
-"""
+PROTOCOL = protocol_text("leftovers", positions=6, camera={"exposure_s": 0.15})
 
 
 def _folders(tmp):

@@ -1,13 +1,19 @@
-"""Start the bench window: ``main(argv=None, sim=False) -> int`` (the exit status of the Qt event loop)."""
+"""Start the bench window: ``main(openers, argv=None, sim=False) -> int`` (the exit status of the Qt event loop).
+
+``openers`` (:class:`nlos_lab.ui.session.BenchOpeners`) is how the window opens benches; the composition root
+gives it (:func:`nlos_lab.app.cli_gui.make_window` builds a window wired as ``nlos-lab gui`` does).
+"""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
+from nlos_lab.geometry import DEFAULT_SCENE, DEFAULT_SEED
 
-def make_window(*, sim: bool = False, scene: str | None = None, seed: int = 0, protocol: str | None = None,
-                output_dir: Path | None = None, refresh_ms: int = 100, settings=None):
+
+def make_window(openers, *, sim: bool = False, scene: str | None = None, seed: int = DEFAULT_SEED,
+                protocol: str | None = None, output_dir: Path | None = None, refresh_ms: int = 100, settings=None):
     """Build the window (a QApplication must exist); with ``sim`` it starts connecting to the simulated rig.
 
     The simulated scene is the protocol's [simulation] scene when it names one (as for ``nlos-lab scan
@@ -29,19 +35,20 @@ def make_window(*, sim: bool = False, scene: str | None = None, seed: int = 0, p
         if named and named != scene:
             raise InvalidParameterError(f"--scene {scene} contradicts the protocol {protocol}, which names the "
                                         f"scene {named}; leave out --scene (the protocol's scene is used)")
-    win = MainWindow(refresh_ms=refresh_ms, output_dir=output_dir, settings=settings)
+    win = MainWindow(openers, refresh_ms=refresh_ms, output_dir=output_dir, settings=settings)
     if protocol:
         win.load_protocol(protocol)
     if sim:
-        scene = (win.protocol.scene if win.protocol is not None and win.protocol.scene else None) or scene or "patch"
+        recorded = win.protocol.scene if win.protocol is not None and win.protocol.scene else None
+        scene = recorded or scene or DEFAULT_SCENE
         win.devices.scene.setCurrentText(scene)
         win.devices.seed.setValue(seed)
         win.connect_sim(scene, seed, False)
     return win
 
 
-def main(argv: list[str] | None = None, sim: bool = False, *, scene: str | None = None, seed: int = 0,
-         protocol: str | None = None, output_dir: Path | None = None) -> int:
+def main(openers, argv: list[str] | None = None, sim: bool = False, *, scene: str | None = None,
+         seed: int = DEFAULT_SEED, protocol: str | None = None, output_dir: Path | None = None) -> int:
     """Run the bench GUI until its window closes. ``argv`` goes to Qt (e.g. ``["-platform", "offscreen"]``)."""
     from PySide6 import QtWidgets
 
@@ -51,7 +58,7 @@ def main(argv: list[str] | None = None, sim: bool = False, *, scene: str | None 
 
     app.setApplicationName("nlos-lab")
     app.setOrganizationName(ORGANISATION)
-    win = make_window(sim=sim, scene=scene, seed=seed, protocol=protocol, output_dir=output_dir,
+    win = make_window(openers, sim=sim, scene=scene, seed=seed, protocol=protocol, output_dir=output_dir,
                       settings=user_settings())
     win.show()
     return int(app.exec())

@@ -1,7 +1,10 @@
 """Render the bench window during and after a simulated scan into PNG screenshots.
 
     Xvfb :99 -screen 0 1920x1200x24 &
-    DISPLAY=:99 .venv/bin/python -m nlos_lab.ui.screenshots [--out docs/screenshots] [--protocol letters-depth]
+    DISPLAY=:99 .venv/bin/python -m nlos_lab.app.gui_screenshots [--out docs/screenshots] [--protocol letters-depth]
+
+:func:`main` takes the window factory (``make_window``) from the composition root, which wires the window to
+the benches it opens (:func:`nlos_lab.app.cli_gui.make_window`), as ``nlos-lab gui`` does.
 
 Runs the protocol on the simulated rig (its [simulation] scene), injects one laser pointing shift so that
 the calibration history shows a rejected frame and its retake, grabs the window when about half the
@@ -23,6 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from nlos_lab.cli_checks import add_seed_argument
+from nlos_lab.geometry import DEFAULT_SCENE
+
 
 def _spin(app, cond, timeout_s: float) -> bool:
     from PySide6 import QtCore
@@ -36,15 +42,16 @@ def _spin(app, cond, timeout_s: float) -> bool:
     return True
 
 
-def main(argv=None) -> int:
+def main(make_window, argv=None) -> int:
+    """Write the screenshots; ``make_window(output_dir=, refresh_ms=)`` builds the wired window."""
     if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
         os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-    ap = argparse.ArgumentParser(prog="python -m nlos_lab.ui.screenshots", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m nlos_lab.app.gui_screenshots", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/screenshots"), help="folder for the PNG files")
     ap.add_argument("--protocol", default="letters-depth",
                     help="protocol to scan (default letters-depth: the letters I, T, I, 60 positions)")
     ap.add_argument("--preset", default="balanced", help="preset of the final reconstruction (default balanced)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
+    add_seed_argument(ap)
     ap.add_argument("--settle-ms", type=float, default=40.0,
                     help="settle time per position in ms, so that the mid-scan grab finds the scan running")
     ap.add_argument("--sizes", default="",
@@ -57,7 +64,6 @@ def main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--sizes takes WIDTHxHEIGHT,…, got {args.sizes!r}")
-    from nlos_lab.ui.app import make_window
     from PySide6 import QtWidgets
 
     from nlos_lab.acquisition.protocols import load_protocol
@@ -65,7 +71,7 @@ def main(argv=None) -> int:
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     args.out.mkdir(parents=True, exist_ok=True)
     protocol = load_protocol(args.protocol)
-    scene = protocol.scene or "patch"
+    scene = protocol.scene or DEFAULT_SCENE
     with tempfile.TemporaryDirectory() as tmp:
         win = make_window(output_dir=Path(tmp), refresh_ms=100)
         win.show()
@@ -85,7 +91,7 @@ def main(argv=None) -> int:
             print("the scan did not start: " + win.banner.plain_text(), file=sys.stderr)
             return 1
         half = protocol.n_positions // 2
-        _spin(app, lambda: win._done >= half and win.recon.renders > 1, 600)
+        _spin(app, lambda: win.scan.done >= half and win.recon.renders > 1, 600)
         _spin(app, lambda: False, 0.3)
         mid = args.out / "gui-mid-scan.png"
         if not sizes:
@@ -96,7 +102,7 @@ def main(argv=None) -> int:
         # the final reconstruction, from the window's own panel
         win.post_panel.preset.setCurrentText(args.preset)
         win.post_panel.run_btn.click()
-        _spin(app, lambda: not win._final_running, 600)
+        _spin(app, lambda: not win.postscan.running, 600)
         if win.final_result is None:
             print("the final reconstruction did not finish: " + win.banner.plain_text(), file=sys.stderr)
             return 1
@@ -108,7 +114,7 @@ def main(argv=None) -> int:
             for width, height in sizes:
                 win.resize(width, height)
                 _spin(app, lambda w=width, h=height: (win.width(), win.height()) == (w, h), 10)
-                win._size_docks()                # the default split of a window opened at that size
+                win.size_docks()                 # the default split of a window opened at that size
                 _spin(app, lambda: False, 1.0)
                 path = args.out / f"gui-{width}x{height}.png"
                 win.grab().save(str(path))
@@ -127,7 +133,3 @@ def main(argv=None) -> int:
         win.close()
     print(f"wrote {mid}, {after} and {view3d} (scan {state}, 3D view: {mode}, platform {app.platformName()})")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

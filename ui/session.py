@@ -10,6 +10,9 @@ thread therefore never waits on acquisition or reconstruction.
   a paused scan waits in its thread for :meth:`resume` or :meth:`abort`);
 * :class:`nlos_lab.reconstruct.live.LiveReconstruction` owns the reconstruction worker thread; its snapshots are
   re-emitted as :attr:`BenchSession.snapshot`.
+
+What opens a bench (simulated rig, real devices) is handed in as :class:`BenchOpeners` by the composition root
+(``nlos_lab.app``): the window knows benches only through :class:`nlos_lab.acquisition.sequencer.Bench`.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +31,7 @@ from nlos_lab.acquisition.events import DeviceRole, EventKind, ScanEvent
 from nlos_lab.acquisition.protocols import Protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanOutcome, ScanRunner, dry_run
 from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
+from nlos_lab.geometry import DEFAULT_SCENE, DEFAULT_SEED
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
 
 SCENES = tuple(_SCENE_FACTORIES)
@@ -44,6 +49,26 @@ def background_priority() -> None:
         os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE))
     except OSError:
         pass
+
+
+def _no_camera_route() -> str:
+    return ""
+
+
+@dataclass(frozen=True)
+class BenchOpeners:
+    """How the window opens benches; the composition root (``nlos_lab.app``) builds it.
+
+    * ``open_bench(**keywords)``: a bench, devices not yet opened: ``sim=True, scene, seed, realistic_timing``
+      for the simulated rig, or ``galvo, camera, bench_file, geometry_scan`` for real devices;
+    * ``open_sim_bench_to_resume(scan_path)``: the simulated rig a partial scan file was started on;
+    * ``camera_route()``: a note on how a real bench's camera is reached when not directly by its address
+      (e.g. through the bridge of a simulated rig served on its own), or "".
+    """
+
+    open_bench: Callable[..., Bench]
+    open_sim_bench_to_resume: Callable[[Path], Bench]
+    camera_route: Callable[[], str] = _no_camera_route
 
 
 @dataclass(frozen=True)
@@ -101,8 +126,9 @@ class BenchSession(QObject):
     snapshot = Signal(object)            # nlos_lab.reconstruct.live.LiveSnapshot
     devices_back = Signal(object)        # tuple of DeviceRole: reconnect_devices found them all again
 
-    def __init__(self, parent=None):
+    def __init__(self, openers: BenchOpeners, parent=None):
         super().__init__(parent)
+        self.openers = openers
         self.bench: Bench | None = None
         self.info: DeviceInfo | None = None
         self.seed = 0
@@ -160,7 +186,7 @@ class BenchSession(QObject):
                 t.join(timeout_s)
 
     # devices --------------------------------------------------------------------------------------------
-    def connect_sim(self, scene: str = "patch", seed: int = 0, realistic_timing: bool = False) -> bool:
+    def connect_sim(self, scene: str = DEFAULT_SCENE, seed: int = DEFAULT_SEED, realistic_timing: bool = False) -> bool:
         """Start the simulated rig and open the real drivers on it."""
         if scene not in SCENES and not scene.lower().endswith((".obj", ".ply")):   # a protocol may name a mesh
             self.error.emit(describe_error(InvalidParameterError(
@@ -169,10 +195,10 @@ class BenchSession(QObject):
             return False
 
         def work():
-            from nlos_lab.app.bench import open_bench
+            from nlos_lab.acquisition.bench_spec import SimRigSpec
 
-            self._open_sim(open_bench(sim=True, scene=scene, seed=seed, realistic_timing=realistic_timing), scene,
-                           seed)
+            bench = self.openers.open_bench(SimRigSpec(scene, seed=seed, realistic_timing=realistic_timing))
+            self._open_sim(bench, scene, seed)
 
         return self._device_task("Connect failed", work)
 
@@ -182,10 +208,9 @@ class BenchSession(QObject):
 
         def work():
             from nlos_lab.acquisition.sequencer import read_resume_info
-            from nlos_lab.app.scripting import open_sim_bench_to_resume
 
             settings = read_resume_info(scan_path).sim_settings()
-            bench = open_sim_bench_to_resume(scan_path)
+            bench = self.openers.open_sim_bench_to_resume(scan_path)
             self._open_sim(bench, settings["scene"], settings["seed"])
 
         return self._device_task("Connect failed", work)
@@ -224,17 +249,16 @@ class BenchSession(QObject):
             return False
 
         def work():
-            from nlos_lab.sim_devices.usb_bridge import ENV_VAR
-
-            from nlos_lab.app.bench import open_bench
-
             as_toml = geometry_source.lower().endswith(".toml")
-            bench = open_bench(galvo=galvo_port, camera=camera_address,
-                               bench_file=geometry_source if as_toml else None,
-                               geometry_scan=None if as_toml else geometry_source)
+            from nlos_lab.acquisition.bench_spec import RealBenchSpec
+
+            bench = self.openers.open_bench(RealBenchSpec(galvo=galvo_port, camera=camera_address,
+                                                          bench_file=geometry_source if as_toml else None,
+                                                          geometry_scan=None if as_toml else geometry_source))
             notes = [f"bench geometry from {geometry_source}"]
-            if os.environ.get(ENV_VAR):
-                notes.insert(0, f"camera reached through {ENV_VAR}={os.environ[ENV_VAR]}")
+            route = self.openers.camera_route()
+            if route:
+                notes.insert(0, route)
             try:
                 bench.galvo.open()
                 bench.camera.open()

@@ -11,10 +11,10 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
-from nlos_lab.ui.world_frame import world_views
+from nlos_lab.ui.world_frame import plot_array, rect_mm, view_images
 from PySide6 import QtCore, QtGui, QtWidgets
 
-from nlos_lab.reconstruct.world_views import intensity_projections
+from nlos_lab.geometry import DEFAULT_BINS, DEFAULT_PIXELS, DEFAULT_TIME_BIN_S
 
 pg.setConfigOptions(antialias=False, background="w", foreground="k")
 
@@ -23,8 +23,8 @@ PS = 1e12
 MM = 1e3
 PLACEHOLDER_X_MM = (-150.0, 150.0)      # the hidden space in front of the paper's 25 cm × 40 cm wall
 PLACEHOLDER_Y_MM = (-100.0, 100.0)
-PLACEHOLDER_PIXELS = 672
-PLACEHOLDER_TIME_NS = 1.024
+PLACEHOLDER_PIXELS = DEFAULT_PIXELS
+PLACEHOLDER_TIME_NS = DEFAULT_BINS * DEFAULT_TIME_BIN_S * 1e9
 
 
 def fixed_unit_axes(plot) -> None:
@@ -114,7 +114,7 @@ class StreakView(QtWidgets.QWidget):
         self.renders = 0
         self.image_item.clear()
         self.title.setText("no streak image yet")
-        # before the first frame: the paper's camera, 672 pixels × 512 bins of 2 ps
+        # before the first frame: the paper's camera (the default pixels, bins and bin width)
         self.plot.setRange(xRange=(0, PLACEHOLDER_PIXELS), yRange=(0.0, PLACEHOLDER_TIME_NS), padding=0)
 
     def set_geometry(self, time_start_s: float, time_bin_s: float, n_positions: int, spot=None) -> None:
@@ -302,8 +302,8 @@ class ReconView(QtWidgets.QWidget):
     clipped to 0, relative to its maximum: the field's usual picture of a reconstruction; the default),
     the depth map (mm from the wall), the confidence's maximum along the depth, and the signed filtered
     heatmap's. Each has its colour bar; the choice stays while new data arrive. The fitted grid's
-    (u, v, w) frame is resampled (:mod:`nlos_lab.ui.world_frame`; the intensity by
-    :func:`nlos_lab.reconstruct.world_views.intensity_projections`, as the figure's)."""
+    (u, v, w) frame is resampled by the figures' own functions (:mod:`nlos_lab.ui.world_frame`), so the depth
+    image is the one ``nlos-lab plot`` draws."""
 
     #: name, title, colour map, colour bar label; the first is the default view
     PANELS = (("intensity", "intensity seen from the wall (max along depth)", "CET-L1", "intensity (relative)"),
@@ -323,9 +323,6 @@ class ReconView(QtWidgets.QWidget):
         "filtered": "<b>filtered heatmap</b>: the filtered volume's largest value on each line of sight from the "
                     "wall, signed, in the reconstruction's own units.",
     }
-    #: the intensity view is resampled onto at most this many world voxels (it is drawn on the GUI thread)
-    MAX_INTENSITY_VOXELS = 500_000
-
     def __init__(self, parent=None):
         super().__init__(parent)
         self.items = {}
@@ -398,8 +395,7 @@ class ReconView(QtWidgets.QWidget):
 
     def clear(self) -> None:
         self._pending_data = None
-        self.world = None
-        self.intensity = None
+        self.images = None             # the WorldImage of each view, as last drawn
         self.grid = None
         self.renders = 0
         for name, item in self.items.items():
@@ -416,30 +412,21 @@ class ReconView(QtWidgets.QWidget):
             return False
         grid, filtered, conf, depth, caption = self._pending_data
         self._pending_data = None
-        world = world_views(grid, filtered, conf, depth)
-        # the figure's intensity picture: half a voxel per pixel (coarser where the grid is large); a grid
-        # on the world axes (the live search grid) is sampled at its own voxel centres, which is exact
-        on_world_axes = bool(np.allclose(np.abs(grid.axes), np.round(np.abs(grid.axes))))
-        front = intensity_projections(filtered, grid, pitch_m=float(min(grid.voxel_size)) if on_world_axes else None,
-                                      max_voxels=self.MAX_INTENSITY_VOXELS)["xy"]
-        self.world, self.intensity, self.grid = world, front, grid
-        rect = QtCore.QRectF(*world.raster.rect_mm())
-        h0, h1, v0, v1 = (float(e) * MM for e in front.extent_m)
-        rects = {"intensity": QtCore.QRectF(h0, v0, h1 - h0, v1 - v0)}
-        fmax = world.filtered_max
-        cmax = world.confidence_max
-        depth_mm = world.depth_m * MM
+        self.images = view_images(grid, filtered, conf, depth)
+        self.grid = grid
+        arrays = {name: plot_array(image, MM if name == "depth" else 1.0) for name, image in self.images.items()}
+        cmax = arrays["confidence"]
         levels = {"intensity": (0.0, 1.0),
-                  "filtered": _finite_levels(fmax),
+                  "filtered": _finite_levels(arrays["filtered"]),
                   "confidence": (0.0, max(1e-6, float(np.nanmax(cmax)) if np.isfinite(cmax).any() else 1.0)),
-                  "depth": _finite_levels(depth_mm)}
+                  "depth": _finite_levels(arrays["depth"])}
         # NaN pixels (no line of sight through the grid, no surface) are not drawn
-        for name, image in (("intensity", front.data.T), ("filtered", fmax), ("confidence", cmax),
-                            ("depth", depth_mm)):
-            self.items[name].setImage(image.astype(np.float32), levels=levels[name])
-            self.items[name].setRect(rects.get(name, rect))
+        for name, image in arrays.items():
+            rect = QtCore.QRectF(*rect_mm(self.images[name]))
+            self.items[name].setImage(image, levels=levels[name])
+            self.items[name].setRect(rect)
             self.bars[name].setLevels(levels[name])
-            self.plots[name].setRange(rects.get(name, rect), padding=0.02)
+            self.plots[name].setRange(rect, padding=0.02)
         n_surface = int(np.count_nonzero(np.isfinite(depth)))
         lo, hi = _finite_levels(np.asarray(depth, dtype=np.float64) * MM)
         depth_txt = (f"surface in {n_surface} columns, {lo:.0f}–{hi:.0f} mm from the wall"
