@@ -160,6 +160,7 @@ BROKEN = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BROKEN))
 def test_each_broken_template_is_named_in_exactly_one_line(tmp_path, capsys, name):
     edit, expected = BROKEN[name]
@@ -216,6 +217,7 @@ def test_check_of_a_file_that_is_not_there_or_not_toml_is_one_line(tmp_path, cap
     assert code == 2 and len(out) == 2 and "bad.toml" in out[0]
 
 
+@pytest.mark.slow
 def test_an_edited_template_runs_a_preview_scan_on_the_simulated_devices(tmp_path, capsys):
     """The operator's way: init, fill in the measured values, check, scan."""
     sim_bench = tmp_path / "sim_bench.toml"

@@ -125,6 +125,7 @@ def test_close_is_idempotent_and_closed_camera_refuses_work(bench):
     ("trigger_mode", "laser"), ("frames_summed", 0), ("frames_summed", 1001), ("frames_summed", 1.5),
     ("trigger_delay_s", -1e-12), ("trigger_delay_s", 21e-9), ("shutter_open", 2), ("no_such", 1),
 ])
+@pytest.mark.slow
 def test_invalid_settings_are_refused_before_anything_is_sent(bench, name, value):
     cam = bench.camera
     before = cam.settings
@@ -270,6 +271,7 @@ def test_unknown_serial_is_not_found(bench):
         bench.make_camera(serial="NOPE").open()
 
 
+@pytest.mark.slow
 def test_sim_devices_process_serves_the_camera_and_galvo_to_another_process(tmp_path):
     """``nlos-lab sim-devices`` as its own process: this process finds the camera through
     NLOS_SC1_SIM, points the galvo over the printed pty, and the frame shows the lit scene."""

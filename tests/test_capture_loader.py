@@ -23,6 +23,7 @@ def scan():
     return simulate_scan("patch", setup=setup, seed=3)
 
 
+@pytest.mark.slow
 def test_each_format_is_read_by_its_own_reader_whatever_the_file_is_called(tmp_path, scan):
     """A scan file named like a y-tal capture and a y-tal capture named like a scan file: each loads as its
     own reader reads it (same images, geometry and times)."""

@@ -1,11 +1,14 @@
 """`nlos-lab demo` (the README's main job) writes a valid scan, reconstruction, PLY and PNG and says where."""
 
 
+import pytest
+
 from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import read_scan
 from nlos_lab.reconstruct import read_reconstruction
 
 
+@pytest.mark.slow
 def test_demo_writes_every_result_and_prints_where(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--protocol", "preview", "--scene", "patch", "--preset", "fast"]) == 0

@@ -43,6 +43,7 @@ def test_a_seed_out_of_range_is_refused_before_anything_is_created(tmp_path, cap
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_the_largest_seed_is_accepted_and_recorded(tmp_path):
     out = tmp_path / "s.h5"
     assert main(["simulate", "--scene", "point", "--positions", "1", "--out", str(out), "--seed", str(2**63 - 1)]) == 0
@@ -134,6 +135,7 @@ def test_a_partial_scan_is_reconstructed_with_a_warning_and_recorded_as_partial(
 
 
 # --- the camera bridge from the environment ------------------------------------------------------------------
+@pytest.mark.slow
 def test_scan_reaches_the_simulated_camera_named_by_the_environment(tmp_path, monkeypatch):
     """`scan` on a bench description honours $NLOS_SC1_SIM as `devices probe` does (without it, the SC-1
     would be looked for on the USB bus and not found)."""

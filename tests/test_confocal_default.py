@@ -69,6 +69,7 @@ def _on(points, part_points, radius_m):
     return points[dist <= radius_m]
 
 
+@pytest.mark.slow
 def test_two_letters_thirty_centimetres_apart_are_both_recovered_by_default(two_letters):
     """Both letters get surface points on their footprints, within one depth sample (3 mm at balanced) of
     their depths, although the far one returns about a tenth of the near one's light."""
@@ -82,6 +83,7 @@ def test_two_letters_thirty_centimetres_apart_are_both_recovered_by_default(two_
         assert abs(np.median(on[:, 2]) - depth) <= step, f"letter {k} at {np.median(on[:, 2]):.4f} m"
 
 
+@pytest.mark.slow
 def test_no_surface_where_nothing_is(two_letters):
     """Most of the 32 × 32 columns see neither letter; no surface point lies more than 2 cm from one."""
     scan, scene = two_letters
@@ -91,6 +93,7 @@ def test_no_surface_where_nothing_is(two_letters):
     assert float(dist.max()) <= 0.02, f"a point {dist.max() * 100:.1f} cm from every object"
 
 
+@pytest.mark.slow
 def test_a_wide_long_capture_runs_by_default():
     """32 × 32 points over a 1 m wall, 4096 bins of 4 ps (2.5 m of depth), a 12 cm patch 1 m away: the default
     command reconstructs it on its own lattice (no grid refused for its size: the lattice holds the whole

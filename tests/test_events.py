@@ -67,6 +67,7 @@ def test_a_printed_event_is_one_readable_log_line():
     assert "EventKind" not in line
 
 
+@pytest.mark.slow
 def test_a_complete_scan_records_the_enum_values_and_its_outcome_is_a_state(bench, tmp_path):
     """Every event the runner recorded is in the file with the kind's string and the message as reason, in
     order; the outcome's state is a ScanState."""
@@ -81,6 +82,7 @@ def test_a_complete_scan_records_the_enum_values_and_its_outcome_is_a_state(benc
     assert all(e.device is None and e.reason is None and e.cause is None for e in events)
 
 
+@pytest.mark.slow
 def test_a_galvo_that_keeps_answering_garbage_gives_a_galvo_fault_and_a_galvo_reconnect(bench, tmp_path):
     """Every reply to the MOVE of position 2 arrives damaged, resends included (the driver gives up after 4
     attempts): the fault and the reconnect name the galvo in their device field, the scan completes."""
@@ -100,6 +102,7 @@ def test_a_galvo_that_keeps_answering_garbage_gives_a_galvo_fault_and_a_galvo_re
     assert (2, b"fault", faults[0].message.encode()[:128]) in recorded(out.path)     # the record's S128 reason
 
 
+@pytest.mark.slow
 def test_a_camera_disconnect_gives_a_camera_fault_and_a_camera_reconnect(bench, tmp_path):
     """The camera drops off the bus halfway through the frame of position 1 and comes back 0.3 s later: the
     fault and the reconnect name the camera."""
@@ -121,6 +124,7 @@ def test_a_camera_disconnect_gives_a_camera_fault_and_a_camera_reconnect(bench, 
     assert all(e.device is DeviceRole.CAMERA for e in faults + back)
 
 
+@pytest.mark.slow
 def test_a_galvo_that_never_comes_back_pauses_with_the_device_as_cause(bench, tmp_path):
     """The galvo's link drops and its servers stop: the scan pauses; the paused event names the device as
     its cause and the galvo as the device, the positions written stay in the file."""
@@ -157,6 +161,7 @@ def test_a_camera_gone_at_the_start_fails_the_scan_naming_the_camera(bench, tmp_
     assert failed.device is DeviceRole.CAMERA and failed.message == out.reason and "Error: " in out.reason
 
 
+@pytest.mark.slow
 def test_a_pointing_shift_is_rejected_and_retaken_for_that_reason(bench, tmp_path):
     """A 3 mm pointing shift on the frame of position 2 (3 reference frames and 2 accepted before it): the
     rejection and its retake carry the pointing-shift reason."""
@@ -170,6 +175,7 @@ def test_a_pointing_shift_is_rejected_and_retaken_for_that_reason(bench, tmp_pat
     assert rejected.reason is retake.reason is RejectReason.POINTING_SHIFT
 
 
+@pytest.mark.slow
 def test_power_beyond_its_tolerance_is_rejected_recorded_and_pauses_for_calibration(bench, tmp_path):
     """A power tolerance of 1e-6 no laser meets: the first position's frames are rejected for power, and
     after its retakes the scan pauses for calibration naming power as the last failed check. The rejection's
@@ -188,6 +194,7 @@ def test_power_beyond_its_tolerance_is_rejected_recorded_and_pauses_for_calibrat
     assert not read_scan(out.path).acquired.any()
 
 
+@pytest.mark.slow
 def test_a_spot_off_at_the_start_pauses_for_calibration_and_a_resume_after_realigning_finishes(bench, tmp_path):
     """The laser pointing is 3 mm off for good before the scan starts: every re-calibration of the start
     reference is rejected for a pointing shift and the scan pauses for calibration before position 0 (the file
@@ -206,6 +213,7 @@ def test_a_spot_off_at_the_start_pauses_for_calibration_and_a_resume_after_reali
     assert again.state is ScanState.DONE and read_scan(path).acquired.all()
 
 
+@pytest.mark.slow
 def test_a_missed_trigger_is_retaken_for_that_reason(bench, tmp_path):
     """The camera misses the laser trigger on the frame of position 0 (after the 3 reference frames): the
     frame is retaken with the missed-trigger reason and the position is then accepted."""
@@ -242,6 +250,7 @@ def test_an_operator_pause_says_so_in_its_cause(bench, tmp_path):
 
 # the window reads the fields, not the message -------------------------------------------------------------
 
+@pytest.mark.slow
 def test_the_window_marks_the_device_the_event_names_not_the_one_its_message_starts_with(qtbot, window):
     """A camera fault whose message begins with "galvo: " lights the camera's fault lamp and leaves the galvo's
     alone; a galvo reconnect whose message begins with "camera" marks the galvo as recovered."""
@@ -261,6 +270,7 @@ def test_the_window_marks_the_device_the_event_names_not_the_one_its_message_sta
                     timeout=5000)
 
 
+@pytest.mark.slow
 def test_the_window_tells_an_operator_pause_from_a_needed_one_by_its_cause(qtbot, window):
     """A pause for calibration whose text reads like the operator's gets the error banner (fix the cause); an
     operator pause with any text gets the warning."""

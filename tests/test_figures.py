@@ -140,6 +140,7 @@ def test_depth_image_puts_each_surface_at_its_world_xy_and_the_nearer_one_in_fro
 
 # --- the figure ---------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_depth_panel_shows_negative_x_on_the_left_and_positive_y_up(recon_path):
     """On a grid turned 180° about the wall normal (u along −x, v along −y, as the fitted grids are), the
     figure's depth panel still shows the world frame: the surface at negative x and positive y sits in the
@@ -163,6 +164,7 @@ def test_depth_panel_shows_negative_x_on_the_left_and_positive_y_up(recon_path):
     assert "(mm)" in fig.axes[1].get_ylabel() and ax.get_xlabel() == "x (mm)" and ax.get_ylabel() == "y (mm)"
 
 
+@pytest.mark.slow
 def test_projection_panels_are_in_world_mm(recon_path):
     """(c) confidence max along z in x-y, (d) max along x in z-y and (e) max along y in x-z: each panel's
     brightest pixel is at the near blob's world position in mm; (e) has z growing downwards, away from (c)."""
@@ -191,6 +193,7 @@ def _signed_recon():
     return rec
 
 
+@pytest.mark.slow
 def test_intensity_projections_clip_negatives_and_peak_at_the_brightest_point():
     """The intensity helper's views (from the wall, along y, along x) lie in [0, 1] with a pixel at 1; the
     brightest is at the bright blob's world position in each view; where every voxel along a line of
@@ -222,6 +225,7 @@ def test_intensity_projections_clip_negatives_and_peak_at_the_brightest_point():
     assert np.all(none[np.isfinite(none)] == 0.0)
 
 
+@pytest.mark.slow
 def test_intensity_panel_is_beside_the_depth_map_and_shows_no_negative_values():
     """Panel (b), right of (a) in the same row, is the intensity seen from the wall: world x across, y up,
     values in [0, 1] (negative filtered values drawn as 0, the colour bar starting at 0), brightest at the
@@ -250,6 +254,7 @@ def test_intensity_panel_is_beside_the_depth_map_and_shows_no_negative_values():
 
 @pytest.mark.parametrize("box_m", [([-0.09, -0.06, 0.18], [0.09, 0.06, 0.29]),      # like the letters' box
                                    ([-0.15, -0.01, 0.24], [0.15, 0.01, 0.26])])     # a thin --box
+@pytest.mark.slow
 def test_panels_share_one_scale_and_stay_readable(box_m):
     """Every panel draws a millimetre with the same length on paper, across and up (so sizes and depths can
     be compared between panels), and even a 300 × 20 × 20 mm volume gets panels over an inch high."""
@@ -269,6 +274,7 @@ def test_panels_share_one_scale_and_stay_readable(box_m):
     np.testing.assert_allclose(scales, scales[0], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_title_names_scan_method_preset_and_voxel_size(recon_path):
     """The title says which scan, method, preset and voxel size made the reconstruction."""
     fig = reconstruction_figure(read_reconstruction(recon_path))
@@ -277,6 +283,7 @@ def test_title_names_scan_method_preset_and_voxel_size(recon_path):
         assert part in title
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ext, magic", [(".png", b"\x89PNG\r\n\x1a\n"), (".pdf", b"%PDF-"), (".svg", b"<?xml")])
 def test_plot_writes_each_format(recon_path, tmp_path, capsys, ext, magic):
     """``nlos-lab plot --out`` writes the format its extension names; the PNG is at least 1600 px wide."""
@@ -292,6 +299,7 @@ def test_plot_writes_each_format(recon_path, tmp_path, capsys, ext, magic):
         assert b"<svg" in out.read_bytes()[:2000]
 
 
+@pytest.mark.slow
 def test_plot_defaults_to_recon_with_png_and_refuses_to_overwrite(recon_path, tmp_path, capsys):
     """Without --out the figure goes beside RECON with .png; a second run refuses to replace it unless
     --overwrite, in one line, and leaves the first figure alone."""
@@ -335,6 +343,7 @@ def test_plot_bad_input_is_one_line(recon_path, tmp_path, capsys, case, message)
     assert not list(tmp_path.glob("*.png")) and not (tmp_path / "fig.jpg").exists()
 
 
+@pytest.mark.slow
 def test_same_reconstruction_gives_the_same_file(recon_path, tmp_path):
     """No date or random ids in the files: drawing one reconstruction twice gives identical bytes."""
     for ext in (".svg", ".pdf"):
@@ -343,6 +352,7 @@ def test_same_reconstruction_gives_the_same_file(recon_path, tmp_path):
         assert one == two, ext
 
 
+@pytest.mark.slow
 def test_drawing_leaves_no_global_matplotlib_state(recon_path, tmp_path):
     """Drawing a figure neither imports pyplot (no global figure manager, no GUI backend) nor leaves the
     rcParams changed, so a notebook or the Qt window that draws one keeps its own settings."""
@@ -367,6 +377,7 @@ def test_figure_format_names_the_allowed_extensions():
         figure_format("x.tiff")
 
 
+@pytest.mark.slow
 def test_write_figure_takes_a_reconstruction_in_memory(tmp_path):
     """The demo and the GUI pass the reconstruction object itself; an empty surface still gives a figure
     that says so."""
@@ -401,6 +412,7 @@ def point_recon(tmp_path_factory):
     return code, stdout.getvalue(), stderr.getvalue(), out, tmp / "recon.png"
 
 
+@pytest.mark.slow
 def test_reconstruct_figure_draws_the_point_where_it_is(point_recon):
     """``reconstruct --figure`` writes recon.png beside recon.h5. For a point scatterer at negative x and
     positive y (the surface it leaves is a small cap around it) the depth panel of the same figure puts
@@ -417,6 +429,7 @@ def test_reconstruct_figure_draws_the_point_where_it_is(point_recon):
     assert np.all(np.abs(data[rows, cols] - p_mm[2]) < 4)
 
 
+@pytest.mark.slow
 def test_intensity_panel_of_a_point_scatterer_peaks_at_its_world_xy(point_recon):
     """The intensity panel (b) of the point's reconstruction: its brightest pixel lies where the filtered
     volume's brightest voxel is (within half a 4 mm voxel and a pixel), within the bright spot around the

@@ -126,6 +126,7 @@ def test_back_facing_surfaces_return_nothing():
     assert not np.any(render_expected(setup, away))
 
 
+@pytest.mark.slow
 def test_occlusion_is_computed_only_for_scenes_that_declare_it():
     """A sphere between the wall and a point shadows it when, and only when, the scene asks for occlusion."""
     setup, _ = fit_time_window(default_setup(n_positions=6, n_pixels=24), np.array([[0.0, 0.0, 0.30]]))

@@ -341,6 +341,7 @@ def _edge_scans(small_scan, tmp_path) -> list:
     return edges
 
 
+@pytest.mark.slow
 def test_mutated_scan_files_and_captures_give_a_result_or_one_line(valid_files, small_scan, tmp_path):
     """Scan files (``EXAMPLES`` mutations) and y-tal captures (as many, half from our own export, half from a
     hand-made confocal capture);
@@ -474,6 +475,7 @@ def _explicit_protocol() -> str:
             'spots_m = [[0.0, 0.05], [0.02, -0.05]]\n[camera]\ntime_range_s = 1e-9\n[output]\npath = "x.h5"\n')
 
 
+@pytest.mark.slow
 def test_mutated_protocols_give_a_protocol_or_one_line():
     bases = [p.read_text() for p in sorted(PROTOCOLS_DIR.glob("*.toml"))] + [_explicit_protocol()]
     parsed = [tomllib.loads(b) for b in bases]
@@ -495,6 +497,7 @@ def test_mutated_protocols_give_a_protocol_or_one_line():
     run()
 
 
+@pytest.mark.slow
 def test_mutated_bench_descriptions_give_a_bench_or_one_line(tmp_path):
     setup = default_setup(n_positions=1, n_pixels=6)
     base_path = write_bench_description(tmp_path / "bench.toml", setup, 5.5e-9,

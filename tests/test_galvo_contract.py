@@ -56,6 +56,7 @@ def test_is_a_galvo_scanner(rig):
     assert isinstance(rig[0], GalvoScanner)
 
 
+@pytest.mark.slow
 def test_open_close_and_context_manager(rig):
     g, sim, _ = rig
     with g as opened:

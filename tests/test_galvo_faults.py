@@ -46,6 +46,7 @@ def sent(sim, prefix: bytes) -> list[bytes]:
     return [line for line in sim.received_lines if line.startswith(prefix)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["corrupt_replies", "bad_checksum_replies", "drop_replies"])
 def test_damaged_or_lost_move_reply_is_retried_and_the_mirror_moves_once(link, fault):
     g, sim = link
@@ -79,6 +80,7 @@ def test_reply_damaged_every_time_gives_a_protocol_error_naming_the_command(link
     assert sim.moves == 1
 
 
+@pytest.mark.slow
 def test_no_reply_at_all_gives_a_timeout_naming_the_command(link):
     g, sim = link
     sim.drop_replies(10, command="POS?")
@@ -87,6 +89,7 @@ def test_no_reply_at_all_gives_a_timeout_naming_the_command(link):
     assert len(sent(sim, b"POS?")) == 4
 
 
+@pytest.mark.slow
 def test_a_late_reply_does_not_confuse_later_commands(link):
     """The MOVE reply comes after the driver gave up waiting: the resend is answered ERR 8 busy after it."""
     g, sim = link
@@ -99,6 +102,7 @@ def test_a_late_reply_does_not_confuse_later_commands(link):
     assert g.position_codes() == (1000, 1000)
 
 
+@pytest.mark.slow
 def test_disconnect_raises_a_clear_error_and_the_next_call_reconnects(link):
     g, sim = link
     g.set_limits(-20000, 20000)
@@ -120,6 +124,7 @@ def test_disconnect_raises_a_clear_error_and_the_next_call_reconnects(link):
     assert sim.position_codes() == (200, 200)
 
 
+@pytest.mark.slow
 def test_a_dropped_link_is_always_reported_as_disconnected_whatever_the_transport_raised(link):
     """A pulled cable shows up as an error from write(), from flush() (``termios.error`` on a pseudo-terminal
     whose other end closed between the two, which is not an OSError) or from the next read, depending on
@@ -140,6 +145,7 @@ def test_a_dropped_link_is_always_reported_as_disconnected_whatever_the_transpor
         assert isinstance(raised.__cause__, LINK_ERRORS)
 
 
+@pytest.mark.slow
 def test_explicit_reconnect(link):
     g, sim = link
     opens = sim.opens
@@ -179,6 +185,7 @@ def test_servo_that_does_not_settle_answers_err_6(link):
     assert st.x_servo_fault and st.fault_events == (0x05,)
 
 
+@pytest.mark.slow
 def test_power_cycle_is_seen_as_a_reset(link):
     g, sim = link
     g.set_limits(-3000, 3000)

@@ -80,6 +80,7 @@ def test_look_at_aims_the_zero_beam():
     np.testing.assert_allclose(optics.wall_point((0, 0)), target, atol=1e-12)
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(POSES, CODE_STEP, CODE_STEP)
 def test_round_trip_codes_to_wall_to_codes_is_exact(optics, cx, cy):

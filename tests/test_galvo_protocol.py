@@ -187,6 +187,7 @@ def test_banner_without_checksum_is_accepted(peer_factory):
     peer.finish()
 
 
+@pytest.mark.slow
 def test_no_banner_then_idn_once_means_the_board_was_running(peer_factory):
     """No banner within the wait: the host sends *IDN? once; a valid reply is enough, no second *IDN?."""
     peer = peer_factory(OPEN[1:3] + OPEN[3:])
@@ -197,6 +198,7 @@ def test_no_banner_then_idn_once_means_the_board_was_running(peer_factory):
     assert peer.received.count(b"*IDN?*56\n") == 1
 
 
+@pytest.mark.slow
 def test_no_banner_and_no_idn_reply_is_not_found_after_the_bounded_retries(peer_factory):
     """Nothing on the port: the *IDN? goes out retries + 1 times, then a not-found error that says so."""
     peer = peer_factory([("expect", b"*IDN?*56\n")] * 3)
@@ -210,6 +212,7 @@ def test_no_banner_and_no_idn_reply_is_not_found_after_the_bounded_retries(peer_
 RUNNING_IDN = [("expect", b"*IDN?*56\n"), ("send", b"GD2,SN0042,1.3.0*18\n")]
 
 
+@pytest.mark.slow
 def test_running_board_with_a_damaged_first_idn_reply_is_asked_again(peer_factory):
     """A board already running (no banner) whose first *IDN? reply arrives damaged: the damaged line
     proves a board is there, so the identity is asked for again and the connect succeeds."""
@@ -223,6 +226,7 @@ def test_running_board_with_a_damaged_first_idn_reply_is_asked_again(peer_factor
     assert peer.received.count(b"*IDN?*56\n") == 2
 
 
+@pytest.mark.slow
 def test_running_board_with_a_dropped_first_idn_reply_is_asked_again(peer_factory):
     """A board already running whose first *IDN? reply is lost on the line: resent after the reply
     timeout, within the normal retries."""
@@ -301,6 +305,7 @@ def test_stale_reply_of_the_wrong_form_is_skipped(peer_factory):
     (b"ERR 2 unknown*1F\n", GalvoCommandError, 2),
     (b"ERR 3 argument*65\n", GalvoCommandError, 3),
 ])
+@pytest.mark.slow
 def test_err_replies_to_move_raise_the_matching_error(peer_factory, reply, error, code):
     body = reply.rstrip(b"\n")
     assert body[body.rfind(b"*") + 1:] == xor_hex(body[:body.rfind(b"*")])

@@ -89,6 +89,7 @@ def two_depths():
     return scan, near, far
 
 
+@pytest.mark.slow
 def test_two_objects_thirty_centimetres_apart_in_depth_are_both_kept(two_depths):
     """The far letter's peak heat is below coarse_min_heat of the maximum. Its signal falls as 1/(r2²·r3²) and
     the backprojection weight gives back only r2·r3, so on raw heat it would be dropped as a ghost. With the
@@ -117,6 +118,7 @@ def test_two_objects_thirty_centimetres_apart_in_depth_are_both_kept(two_depths)
         assert np.count_nonzero(np.abs(recon.points[on, 2] - depth) <= 0.01) >= 10, f"no surface at {depth} m"
 
 
+@pytest.mark.slow
 def test_the_default_reconstruction_keeps_both_objects(two_depths):
     """``reconstruct`` without a box makes the same grid: both letters inside, surfaces at both depths."""
     scan, near, far = two_depths
@@ -147,6 +149,7 @@ def coarse_axes(scene):
     return principal_axes(pts, weights, scan.setup.wall_normal), scan.setup.wall_normal
 
 
+@pytest.mark.slow
 def test_a_square_keeps_the_wall_frame():
     """The principal axes of a square are arbitrary, so the grid of a 6 cm square patch facing the wall is
     the wall frame itself, with no turn about the normal and no tilt."""
@@ -154,6 +157,7 @@ def test_a_square_keeps_the_wall_frame():
     np.testing.assert_allclose(axes, wall_frame(normal), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_an_elongated_diagonal_bar_turns_the_grid_along_it():
     """A 16 × 4 cm bar at 30° from x, facing the wall: u turns along the bar (to within the MIN_TURN_DEG
     the coarse voxels can place it), and w stays the wall normal."""

@@ -41,6 +41,7 @@ def no_traceback(win):
     assert "Traceback" not in text and 'File "' not in text
 
 
+@pytest.mark.slow
 def test_a_scan_started_from_the_window_completes_and_every_view_updates(qtbot, window, tmp_path):
     ready(qtbot, window, tmp_path, n=6)
     assert "GD2" in window.devices.galvo_text.text() and "SC-1" in window.devices.camera_text.text()
@@ -69,6 +70,7 @@ def test_a_scan_started_from_the_window_completes_and_every_view_updates(qtbot, 
     assert window.run_panel.out_path.text() == str(tmp_path / "tiny-1.h5")
 
 
+@pytest.mark.slow
 def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtbot, window, tmp_path):
     ready(qtbot, window, tmp_path, n=16, settle_ms=80)   # ≥ 1 s of scan left after each pause
     rp = window.run_panel
@@ -99,6 +101,7 @@ def test_pause_resume_and_abort_from_the_window_keep_every_recorded_position(qtb
     assert "[paused]" in kinds and "[resumed]" in kinds and "[aborted]" in kinds
 
 
+@pytest.mark.slow
 def test_a_device_fault_mid_scan_pauses_with_the_reason_and_resume_finishes(qtbot, window, tmp_path):
     """The galvo's x servo sticks while the scan is paused: the retakes fail, the scan pauses itself and the
     window says why and what to do; with the servo free again, Resume finishes a complete file."""
@@ -145,6 +148,7 @@ def nominal_bench_file(path, n_pixels=672, n_bins=512):
     return write_bench_description(path, setup, setup.time_start_s, default_calibration_spot(setup, counts=1.0))
 
 
+@pytest.mark.slow
 def test_a_real_bench_without_a_geometry_source_is_refused(qtbot, window, tmp_path):
     """Real devices cannot tell where their wall pixels are: connecting them without a bench description or
     scan file is refused up front (nothing is opened) instead of assuming the paper's nominal bench."""
@@ -191,6 +195,7 @@ def test_dry_run_from_the_protocol_panel(qtbot, window, tmp_path):
     assert "position 1" in window.protocol_panel.dry_result.text()
 
 
+@pytest.mark.slow
 def test_closing_the_window_mid_scan_keeps_the_recorded_positions(qtbot, tmp_path):
     win = make_window(output_dir=tmp_path, refresh_ms=40)
     win.show()
@@ -204,6 +209,7 @@ def test_closing_the_window_mid_scan_keeps_the_recorded_positions(qtbot, tmp_pat
     assert 1 <= n and scan.acquired.tolist() == [True] * n + [False] * (8 - n)
 
 
+@pytest.mark.slow
 def test_an_output_folder_that_does_not_exist_is_refused_before_anything_moves(qtbot, window, tmp_path):
     ready(qtbot, window, tmp_path, n=4)
     moves = window.session.bench.sim_galvo.moves
@@ -215,6 +221,7 @@ def test_an_output_folder_that_does_not_exist_is_refused_before_anything_moves(q
     no_traceback(window)
 
 
+@pytest.mark.slow
 def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_path):
     """`nlos-lab gui --sim --protocol letters-depth`: the rig images the protocol's scene (letters-iti), as
     `nlos-lab scan --sim` would; a --scene that contradicts the protocol's is refused before any window."""
@@ -239,6 +246,7 @@ def test_command_line_options_start_the_window_on_the_simulated_rig(qtbot, tmp_p
         make_window(sim=bad.sim, scene=bad.scene, seed=bad.seed, protocol=bad.protocol, output_dir=tmp_path)
 
 
+@pytest.mark.slow
 def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
     """``nlos_lab.app.cli_gui.main`` (the wired ``nlos_lab.ui.app.main``) in its own process (its own
     QApplication): on the simulated rig, closed after 1.5 s."""
@@ -264,6 +272,7 @@ def test_main_runs_the_event_loop_until_the_window_closes(tmp_path):
     assert "layout" in settings.read_text()       # the window it ran remembered its layout there
 
 
+@pytest.mark.slow
 def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, window, tmp_path, monkeypatch):
     """The "real devices" path: the GD-2 driver on the rig's pseudo-terminal, the SC-1 driver through the
     camera bridge named by $NLOS_SC1_SIM (as `nlos-lab sim-devices` serves them), the bench geometry from a

@@ -53,6 +53,7 @@ def unplug_on(win, kind, position):
     return done
 
 
+@pytest.mark.slow
 def test_unplugging_the_camera_mid_scan_pauses_with_a_sentence_and_resume_finishes(qtbot, window, tmp_path):
     ready(qtbot, window, tmp_path, n=6)
     rp = window.run_panel
@@ -79,6 +80,7 @@ def test_unplugging_the_camera_mid_scan_pauses_with_a_sentence_and_resume_finish
         assert len(re.findall(rf"\[accepted\] position {k} written", window.log.toPlainText())) == 1
 
 
+@pytest.mark.slow
 def test_a_camera_gone_during_a_scheduled_recalibration_holds_the_scan_and_resume_finishes(qtbot, window,
                                                                                            tmp_path):
     """The runner cannot pause inside a scheduled re-calibration and ends on the camera; the window holds the

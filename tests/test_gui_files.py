@@ -22,6 +22,7 @@ def scan_file(tmp_path_factory):
 
 
 
+@pytest.mark.slow
 def test_open_a_scan_file_shows_its_images_calibration_and_a_reconstruction(qtbot, window, scan_file):
     assert window.open_file(scan_file, "scan")
     qtbot.waitUntil(lambda: window.banner.title_is("Scan file opened"), timeout=WAIT_MS)
@@ -41,6 +42,7 @@ def test_open_a_scan_file_shows_its_images_calibration_and_a_reconstruction(qtbo
                                         np.log1p(scan.images[1].astype(np.float32))), timeout=WAIT_MS)
 
 
+@pytest.mark.slow
 def test_open_a_reconstruction_file_shows_its_stages_and_its_source_scan(qtbot, window, scan_file, tmp_path):
     recon = reconstruct(read_scan(scan_file), preset("fast"), source_scan=str(scan_file))
     path = tmp_path / "recon.h5"

@@ -48,6 +48,7 @@ def _grab(view):
     return np.frombuffer(shot.constBits(), dtype=np.uint8, count=shot.sizeInBytes()).copy()
 
 
+@pytest.mark.slow
 def test_the_intensity_view_of_a_point_scatterer_is_bright_where_the_point_is(qtbot, window, point_recon):
     """Opened from its file, the reconstruction is shown as its intensity first: the brightest pixel lies
     where the filtered volume's brightest voxel is (within half a voxel and a pixel), near the point's world
@@ -81,6 +82,7 @@ def test_the_intensity_view_of_a_point_scatterer_is_bright_where_the_point_is(qt
     assert tuple(bar.levels()) == pytest.approx((0.0, 1.0))
 
 
+@pytest.mark.slow
 def test_switching_views_changes_what_the_window_draws_and_the_choice_stays(qtbot, window, point_recon):
     """Picking Depth, Confidence or Filtered in the View box shows that view (another picture on screen and
     its own key); the choice stays when the next reconstruction is drawn, and Intensity brings it back."""
@@ -111,6 +113,7 @@ def test_switching_views_changes_what_the_window_draws_and_the_choice_stays(qtbo
         view.set_view("heat")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
 def test_the_intensity_view_puts_a_blob_at_its_world_xy_and_clips_negative_values(qtbot, window, tilt_deg):
     """A grid turned by 180° about the wall normal (u = −x, v = −y), optionally tilted about y, holding the

@@ -62,6 +62,7 @@ def axis_problems(win):
     return problems, checked
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [(1280, 800), (1366, 768), (1920, 1080)])
 def test_every_plot_shows_its_axes_whole_inside_the_window(qtbot, window, size):
     # the calibration history of a whole scan: its summary line is at its longest
@@ -83,6 +84,7 @@ def test_every_plot_shows_its_axes_whole_inside_the_window(qtbot, window, size):
         assert ("SurfaceView3D" in views) == (tab == "surface3d" and window.surface3d.mode != "opengl")
 
 
+@pytest.mark.slow
 def test_the_default_size_fits_the_screen_and_the_window_shrinks_to_1280_by_800(qtbot, window):
     avail = window.screen().availableGeometry()
     size = window.default_size()
@@ -92,6 +94,7 @@ def test_the_default_size_fits_the_screen_and_the_window_shrinks_to_1280_by_800(
     assert window.minimumWidth() <= 1280 and window.minimumHeight() <= 800
 
 
+@pytest.mark.slow
 def test_layout_and_last_protocol_and_files_are_remembered(qtbot, tmp_path, monkeypatch):
     ini = tmp_path / "settings" / "bench.ini"
     monkeypatch.setenv(ENV_VAR, str(ini))

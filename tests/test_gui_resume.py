@@ -43,6 +43,7 @@ def partial_scan(path, scene: str, seed: int, stop_after: int):
     assert outcome.state == "aborted" and outcome.acquired == stop_after
 
 
+@pytest.mark.slow
 def test_loading_a_protocol_that_names_another_scene_reconnects_the_simulated_rig(qtbot, window, tmp_path):
     window.devices.connect_btn.click()                       # the Devices panel's scene: patch
     qtbot.waitUntil(lambda: connected(window), timeout=WAIT_MS)
@@ -56,6 +57,7 @@ def test_loading_a_protocol_that_names_another_scene_reconnects_the_simulated_ri
     qtbot.waitUntil(window.run_panel.start_btn.isEnabled, timeout=WAIT_MS)
 
 
+@pytest.mark.slow
 def test_resume_from_the_window_completes_a_partial_file_with_its_own_scene_and_seed(qtbot, window, tmp_path):
     path = tmp_path / "partial.h5"
     partial_scan(path, "patch", seed=7, stop_after=2)

@@ -36,6 +36,7 @@ def letters_recon(letters_scan):
     return path, recon
 
 
+@pytest.mark.slow
 def test_a_reconstruction_of_the_letters_is_shown_as_seen_from_the_wall(qtbot, window, letters_recon):
     """The letters I, T, I stand at x = −65, 0, +65 mm, 220, 240, 260 mm from the wall, the T's bar at the top
     (+y). The grid runs along −x and −y here (u·x < 0, v·y < 0), so a view drawn in (u, v) would show
@@ -117,6 +118,7 @@ def test_proposed_file_names_count_on_instead_of_piling_up_suffixes(tmp_path):
     assert unique_path(base).name == "paper-60-2.h5"
 
 
+@pytest.mark.slow
 def test_the_final_reconstruction_runs_off_the_gui_thread_and_its_result_appears(qtbot, window, letters_scan):
     assert window.open_file(letters_scan, "scan")
     qtbot.waitUntil(lambda: window.post_panel.scan_path == letters_scan and window.post_panel.run_btn.isEnabled(),
@@ -145,6 +147,7 @@ def test_the_final_reconstruction_runs_off_the_gui_thread_and_its_result_appears
     assert params["preset"] == "fast" and params["partial_scan"] is False and params["positions_total"] == 30
 
 
+@pytest.mark.slow
 def test_a_final_reconstruction_can_be_cancelled_and_writes_nothing(qtbot, window, letters_scan, tmp_path):
     scan = tmp_path / "copy.h5"
     scan.write_bytes(letters_scan.read_bytes())
@@ -189,6 +192,7 @@ def test_export_writes_the_view_as_an_image_file(qtbot, window, letters_recon, t
     assert "name the file with one of .png" in window.banner.plain_text()
 
 
+@pytest.mark.slow
 def test_the_share_of_saturated_bins_is_shown_per_position(qtbot, window, tmp_path):
     """A bin at the 16-bit full scale (65535 counts) clipped: the calibration history shows, per position,
     the share of such bins in the accepted frame."""
@@ -208,6 +212,7 @@ def test_the_share_of_saturated_bins_is_shown_per_position(qtbot, window, tmp_pa
     assert window.calibration.saturation == pytest.approx({0: 0.0, 1: 40 / images[1].size, 2: 0.0})
 
 
+@pytest.mark.slow
 def test_the_window_draws_the_depth_image_of_the_figure(qtbot, window, letters_recon, tmp_path):
     """One picture of one reconstruction file: the depth image the window shows is, pixel for pixel, the one
     ``nlos-lab plot`` draws as its panel (a) (the same depths in mm, NaN where no column has a surface, on the
@@ -227,6 +232,7 @@ def test_the_window_draws_the_depth_image_of_the_figure(qtbot, window, letters_r
     assert (rect.left(), rect.right(), rect.top(), rect.bottom()) == pytest.approx(drawn.get_extent(), abs=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
 def test_the_window_draws_each_voxel_where_it_is_in_the_world(qtbot, window, tilt_deg):
     """A grid turned by 180° about the wall normal (u = −x, v = −y), optionally with w tilted by ``tilt_deg``

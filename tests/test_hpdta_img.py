@@ -68,6 +68,7 @@ def recorded(tmp_path_factory):
     return folder, scan
 
 
+@pytest.mark.slow
 def test_imported_set_equals_the_sequencers_scan(recorded, tmp_path):
     folder, scan = recorded
     out = tmp_path / "imported.h5"
@@ -85,6 +86,7 @@ def test_imported_set_equals_the_sequencers_scan(recorded, tmp_path):
     assert scan.images.max() > 100                     # a lit scene, not empty frames
 
 
+@pytest.mark.slow
 def test_saved_img_carries_the_settings_and_the_scaling_table(recorded):
     folder, scan = recorded
     img = read_img(folder / "spot000.img")
@@ -159,6 +161,7 @@ def test_corrupted_files_are_refused_naming_the_file(tmp_path, damage, match):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.slow
 def test_convert_refuses_a_damaged_member_of_the_set_with_one_line(recorded, tmp_path):
     folder, _ = recorded
     import shutil
@@ -200,6 +203,7 @@ def test_an_image_that_does_not_fit_the_bench_is_refused(recorded, tmp_path):
         import_img_set(tmp_path / "set.toml")
 
 
+@pytest.mark.slow
 def test_a_scan_file_exports_as_an_img_set_that_imports_back_equal(recorded, tmp_path):
     folder, scan = recorded
     res = _cli("convert", folder / "scan.h5", tmp_path / "set.toml")

@@ -64,6 +64,7 @@ def _report(result: subprocess.CompletedProcess[str]) -> str:
 
 # --- the tree as it is ----------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_the_tree_keeps_every_contract(tmp_path):
     result = lint(assemble(tmp_path))
     assert result.returncode == 0, _report(result)
@@ -94,9 +95,9 @@ PLANTED = [
     # a driver that knew its simulator could not be trusted on the real device
     ("layers", "nlos_lab/drivers/gd2.py", _in_function("from nlos_lab.sim_devices import gd2_firmware"),
      "nlos_lab.drivers.gd2 -> nlos_lab.sim_devices.gd2_firmware"),
-    # the future SPAD camera's SDK, not installed here, is still refused to the core
-    ("core-libraries", "nlos_lab/acquisition/devices/camera.py", _in_function("import snapi"),
-     "nlos_lab.acquisition.devices.camera -> snapi"),
+    # PicoQuant's TCSPC library belongs to its driver: the core never imports it
+    ("core-libraries", "nlos_lab/acquisition/devices/camera.py", _in_function("import snAPI"),
+     "nlos_lab.acquisition.devices.camera -> snAPI"),
     ("core-libraries", "nlos_lab/io/scanfile.py", "\nimport serial  # noqa: E402\n", "nlos_lab.io.scanfile -> serial"),
     # a driver that rendered a scene could hand back a measurement no device made
     ("drivers", "nlos_lab/drivers/sc1.py", _in_function("from nlos_lab import simulate"),
@@ -116,6 +117,7 @@ def test_every_contract_has_a_planted_violation():
 
 @pytest.mark.parametrize(("contract", "path", "planted", "reported"), PLANTED,
                          ids=[f"{c}:{p.removeprefix('nlos_lab/')}" for c, p, _, _ in PLANTED])
+@pytest.mark.slow
 def test_a_planted_import_breaks_its_contract(tmp_path, contract, path, planted, reported):
     tree = assemble(tmp_path)
     target = tree / path

@@ -5,6 +5,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from nlos_lab import jit_cache
 
 
@@ -25,6 +27,7 @@ def _env_without_cache_dir(tmp_path):
     return env
 
 
+@pytest.mark.slow
 def test_a_kernel_module_compiles_into_the_keyed_directory(tmp_path):
     """Importing a module that defines cached kernels (it imports numba first) points numba's configuration,
     and the environment its child processes inherit, at this source version's directory."""
@@ -37,6 +40,7 @@ def test_a_kernel_module_compiles_into_the_keyed_directory(tmp_path):
     assert config_dir.startswith(str(tmp_path / "nlos-lab" / "numba")) and os.path.isdir(config_dir)
 
 
+@pytest.mark.slow
 def test_the_sources_are_hashed_once_per_process(tmp_path):
     """Every kernel module calls configure() at its top; only the first call hashes the sources."""
     code = ("import nlos_lab.jit_cache as j\n"
@@ -51,6 +55,7 @@ def test_the_sources_are_hashed_once_per_process(tmp_path):
     assert out.stdout.split() == ["1", "True"]
 
 
+@pytest.mark.slow
 def test_importing_the_package_and_a_file_reader_has_no_side_effects(tmp_path):
     """``import nlos_lab`` and reading scan files neither hash the sources nor touch any cache: no
     NUMBA_CACHE_DIR is set, no cache directory is created, numba is not even imported."""
@@ -62,6 +67,7 @@ def test_importing_the_package_and_a_file_reader_has_no_side_effects(tmp_path):
     assert not (tmp_path / "nlos-lab").exists() and list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_user_cache_directory_is_left_alone(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "mine"), XDG_CACHE_HOME=str(tmp_path / "xdg"))
     code = "import nlos_lab.forward, numba.core.config as c; print(c.CACHE_DIR)"

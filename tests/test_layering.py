@@ -18,6 +18,8 @@ import shutil
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSITION_ROOT = "nlos_lab.app"
 ERRORS_MODULE = "nlos_lab.errors"
@@ -87,10 +89,12 @@ def test_the_checker_reads_the_mapped_folders_under_their_installed_names():
     assert found["nlos_lab.geometry"] == ROOT / "nlos_lab" / "geometry.py"
 
 
+@pytest.mark.slow
 def test_no_module_outside_the_composition_root_imports_by_name():
     assert dynamic_imports(ROOT) == []
 
 
+@pytest.mark.slow
 def test_every_public_error_class_of_the_core_lives_in_nlos_lab_errors():
     assert error_classes_outside_errors(ROOT) == []
 
@@ -108,6 +112,7 @@ def _append(path: Path, text: str) -> None:
     path.write_text(path.read_text() + text)
 
 
+@pytest.mark.slow
 def test_an_import_by_name_is_reported_outside_the_composition_root_only(tmp_path):
     root = _copy_tree(tmp_path)
     _append(root / "nlos_lab" / "reconstruct" / "grid.py",
@@ -121,6 +126,7 @@ def test_an_import_by_name_is_reported_outside_the_composition_root_only(tmp_pat
     assert "nlos_lab.sim_devices.rig imports by name (__import__('nlos_lab.drivers.sc1'))" in found[1]
 
 
+@pytest.mark.slow
 def test_a_public_error_class_outside_nlos_lab_errors_is_reported(tmp_path):
     root = _copy_tree(tmp_path)
     _append(root / "nlos_lab" / "io" / "scanfile.py", "\n\nclass PlantedError(ValueError):\n    pass\n")

@@ -84,6 +84,7 @@ def _lattice(scan, time_factor=1):
 
 @pytest.mark.parametrize("diffuse, snr, time_factor", [(False, 0.8, 1), (True, 0.08, 1), (False, 3.0, 2)],
                          ids=["retroreflective", "diffuse", "bins-summed"])
+@pytest.mark.slow
 def test_transform_equals_the_dense_reference(small_scan, diffuse, snr, time_factor):
     """The FFT Wiener deconvolution with the numba resamplings equals the same operator written as dense
     matrices and a dense linear solve (float64), on a non-square grid with different pitches along u and v,

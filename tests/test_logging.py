@@ -98,6 +98,7 @@ def test_an_unwritable_log_file_is_refused_in_one_line(tmp_path, capsys):
     assert len(err) == 1 and "cannot write the log file" in err[0]
 
 
+@pytest.mark.slow
 def test_a_scan_appends_its_log_beside_the_scan_file_also_on_resume(tmp_path, monkeypatch, capsys):
     out = tmp_path / "night.h5"
     log_path = tmp_path / "night.log"
@@ -151,6 +152,7 @@ def test_a_log_file_that_cannot_be_written_any_more_says_so_once(tmp_path, capsy
     assert err.count("cannot write the log file") == 1 and "No space left" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_the_demo_writes_a_fresh_scan_log_beside_its_scan(tmp_path, capsys):
     out = tmp_path / "demo"
     out.mkdir()
@@ -163,6 +165,7 @@ def test_the_demo_writes_a_fresh_scan_log_beside_its_scan(tmp_path, capsys):
     assert len(re.findall(r"sequencer .*\[accepted\] position \d+:", text)) == 12
 
 
+@pytest.mark.slow
 def test_a_resent_galvo_command_and_a_reconnect_are_warnings(tmp_path, caplog):
     from nlos_lab.drivers.gd2 import GD2Galvo
     from nlos_lab.sim_devices.gd2 import SimGD2

@@ -335,6 +335,7 @@ def shared(request):
     return path, load_capture(path), load_capture(path, direct_cut="none")
 
 
+@pytest.mark.slow
 def test_shared_captures_load_on_the_release_lattice_with_the_direct_reflection_cut(shared):
     """64 × 64 confocal spots over ±0.2 m on the wall z = 0, 4 ps bins; the auto cut lies between the
     direct decay and the chart's return, and the return's peak is 0.40–0.44 m from the wall (half the
@@ -365,6 +366,7 @@ def test_shared_captures_load_on_the_release_lattice_with_the_direct_reflection_
     assert rise > cut + 2
 
 
+@pytest.mark.slow
 def test_convert_writes_a_shared_capture_as_a_scan_file_that_reads_back_equal(tmp_path, capsys):
     src = SHARED / CAPTURES[0]
     assert src.is_file(), f"the shared capture {src} is missing"

@@ -49,6 +49,7 @@ def _reference(setup, grid, images, jitter, alpha):
                for n in range(setup.n_positions))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("confocal", [False, True])
 @pytest.mark.parametrize("alpha", [1.0, 0.5, 0.0])
 def test_kernel_matches_the_reference(confocal, alpha):

@@ -17,6 +17,9 @@ from scipy.signal import find_peaks
 from nlos_lab.app.cli import main
 from nlos_lab.reconstruct.recfile import read_reconstruction
 
+# the shared captures' reconstructions take seconds each; the fast lane leaves them out
+pytestmark = pytest.mark.slow
+
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CHART_DEPTH_M = 0.40
 DEPTH_TOL_M = 0.01

@@ -156,6 +156,7 @@ def test_the_paired_kernel_refuses_offsets_float32_cannot_hold():
         bp.add_positions([0, 1], [np.ones((1, 64), np.float32)] * 2, [0.0, 0.0])
 
 
+@pytest.mark.slow
 def test_the_crashing_file_no_longer_kills_the_process(tmp_path, scan):
     """The file that crashed the process with SIGSEGV, end to end in a child process: the reader refuses it
     (exit status 2, one line); a signal would show as a negative return code."""
@@ -193,6 +194,7 @@ def test_wrongly_typed_attributes_give_one_line(path, mutate, match):
     ("/calibration/power", np.array([1.0, 2.0]), "shape"),
     ("/geometry/wall_normal", np.zeros((3, 3)), "shape"),
 ])
+@pytest.mark.slow
 def test_wrongly_typed_datasets_give_one_line(path, item, value, match):
     _replace(path, item, value)
     with pytest.raises(MalformedItemError, match=match) as err:
@@ -305,6 +307,7 @@ def test_bench_path_with_a_nul_byte_is_one_line():
 
 # --- the check in a child process, as CI runs it --------------------------------------------------------------
 
+@pytest.mark.slow
 def test_kernel_guard_in_a_child_process_survives_every_kernel(tmp_path):
     """The same refusal in a fresh interpreter for every kernel this CPU has: no signal, one line each."""
     code = textwrap.dedent("""

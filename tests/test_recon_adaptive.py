@@ -25,6 +25,9 @@ from nlos_lab.reconstruct.prepared import PreparedScan
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 from nlos_lab.simulate import simulate_scan
 
+# module fixtures reconstruct whole simulated scans (seconds each); the fast lane leaves them out
+pytestmark = pytest.mark.slow
+
 DEPTH_TOL_M = 0.2e-3
 
 

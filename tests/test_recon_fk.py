@@ -70,6 +70,7 @@ def test_transients_are_read_at_their_round_trip(small_scan):
     assert np.max(np.abs(fast - ref)) <= 1e-5 * ref.max()
 
 
+@pytest.mark.slow
 def test_stolt_migration_equals_the_direct_reference(small_scan):
     """The FFT + numba Stolt interpolation equals the same mapping written as explicit Fourier sums and
     np.interp (float64), at nodes inside and outside the scanned aperture, on a non-square grid with
@@ -89,6 +90,7 @@ def test_stolt_migration_equals_the_direct_reference(small_scan):
     assert np.max(np.abs(fast - ref)) <= 1e-4 * ref.max()
 
 
+@pytest.mark.slow
 def test_patch_is_recovered_at_its_depth():
     """`reconstruct --method fk` on the capture's own lattice (one column per scan point, no coarse pass, no
     resampling) puts a 3 cm patch at (3, −2, 25) cm within one depth sample (3 mm) of its depth and within one
@@ -108,6 +110,7 @@ def test_patch_is_recovered_at_its_depth():
     assert np.all(np.abs(pts[:, :2] - centre[:2]) <= 0.015 + 0.013)
 
 
+@pytest.mark.slow
 def test_letters_are_recovered_at_their_depths():
     """The letters I, T, I at 22, 24 and 26 cm: the surface points over each letter lie within one depth
     sample (3 mm) of that letter's depth, and at least 90 % of the scan points in front of each letter
@@ -132,6 +135,7 @@ def patch_scan():
     return _confocal_scan(patch(centre=(0.03, -0.02, 0.25), size_m=0.03), nx=24, angle_deg=20.0, seed=3)
 
 
+@pytest.mark.slow
 def test_rotated_grid_and_rotated_spot_lattice_find_the_same_point(patch_scan):
     """With the spot lattice turned 20° in the wall plane, the brightest voxel of an axis-aligned grid and of
     a grid turned 30° about the normal and tilted 20° lie at the patch, within 1.5 voxel of each other."""

@@ -102,6 +102,7 @@ def confocal_board_scan():
     return scan, scene
 
 
+@pytest.mark.slow
 def test_tilted_board_of_a_confocal_capture_is_inside_the_grid_and_covered(confocal_board):
     """The default command (balanced, no box) on the large tilted board: its far end lies deeper than the
     search cube's nominal 0.8 m and is dimmer than the near end, yet the fine grid contains the whole
@@ -123,6 +124,7 @@ def streak_board_scan():
     return simulate_scan(scene, default_setup(n_positions=60, n_pixels=336), seed=0), scene
 
 
+@pytest.mark.slow
 def test_tilted_board_on_the_streak_bench_is_inside_the_grid_and_covered():
     """A 20 × 15 cm board tilted 30° at 25 cm on the paper's bench (60 positions, 336 pixels): the coarse
     pass's confident voxels stop short of its dimmer far end; the grid still contains the visible board
@@ -135,6 +137,7 @@ def test_tilted_board_on_the_streak_bench_is_inside_the_grid_and_covered():
     assert coverage(recon.points, truth) >= 0.90
 
 
+@pytest.mark.slow
 def test_two_objects_twenty_centimetres_apart_in_depth_are_both_inside():
     """A 3 cm patch at 20 cm and a 6 cm patch at 40 cm (the search cube's nominal far face) on the bench
     with 4 ps bins: both inside the fine grid, both found at their depths (within 1 cm)."""
@@ -151,6 +154,7 @@ def test_two_objects_twenty_centimetres_apart_in_depth_are_both_inside():
         assert abs(np.median(near[:, 2]) - part.centroid()[2]) <= 0.01
 
 
+@pytest.mark.slow
 def test_a_grid_over_the_voxel_limit_gets_a_coarser_voxel_not_a_smaller_box(confocal_board):
     """With a voxel limit too small for the board at the requested 1 mm voxel, backprojection's fine grid
     takes a coarser voxel that the limit allows instead of cutting the object's extent: it still holds the

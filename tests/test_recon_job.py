@@ -70,6 +70,7 @@ def _no_leftovers(folder, *keep):
     assert sorted(p.name for p in folder.iterdir()) == sorted(keep)
 
 
+@pytest.mark.slow
 def test_run_job_writes_what_the_command_line_writes(scan_path, tmp_path, capsys):
     """From Python, run_job makes the command's files: every dataset, the parameters (with positions_total
     and partial_scan), the source and the PLY are the same; the figure is drawn beside it too."""

@@ -37,6 +37,7 @@ def traced_peak(fn) -> int:
         tracemalloc.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("adaptive", [False, True])
 def test_estimate_bounds_the_measured_peak_within_a_factor_two(adaptive):
     """Estimate (without the fixed allowance for numba's own allocations, which tracemalloc cannot see)
@@ -57,6 +58,7 @@ def test_estimate_bounds_the_measured_peak_within_a_factor_two(adaptive):
     assert peak <= predicted <= 2 * peak
 
 
+@pytest.mark.slow
 def test_full_grid_peak_does_not_grow_with_positions():
     """32 positions instead of 8 (4 per kernel call): 24 more positions of data (6 MB as float32) must
     add less than a quarter of that to the peak — the prepared images of only one chunk exist at a time."""
@@ -69,6 +71,7 @@ def test_full_grid_peak_does_not_grow_with_positions():
     assert prepared_bytes(32, 64, 1024) - prepared_bytes(8, 64, 1024) >= extra_data
 
 
+@pytest.mark.slow
 def test_refuses_what_does_not_fit_the_configured_budget():
     scan = scan_of(8)
     params = preset("balanced").with_(voxel_size_m=0.001, memory_budget_bytes=100_000_000)

@@ -27,6 +27,7 @@ from nlos_lab.reconstruct.testing.reference import reference_backprojection
 from nlos_lab.scan import CalibrationSpot, Scan
 
 
+@pytest.mark.slow
 def test_time_major_layout_holds_bin_r_minus_1_of_every_pixel_in_row_r():
     rng = np.random.default_rng(0)
     images = rng.random((3, 21, 37)).astype(np.float32)
@@ -50,6 +51,7 @@ def _scan(rng):
                 calibration_spot=spot)
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("each_kernel")
 @pytest.mark.parametrize("factors", [(1, 1), (3, 2)])
 def test_prepared_scan_backprojects_like_the_backprojector_and_the_reference(factors):

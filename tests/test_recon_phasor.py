@@ -106,6 +106,7 @@ def test_bad_method_parameters_are_refused(bad):
         ReconParams(**bad)
 
 
+@pytest.mark.slow
 def test_patch_is_found_at_its_depth_and_the_file_records_the_pulse(tmp_path, capsys):
     """The 2 cm patch at 25 cm (forward model, noise; 24 positions × 168 pixels) by ``--method phasor``
     from the command line: the median depth of its surface points is within one fine voxel (3 mm) of
@@ -195,6 +196,7 @@ def _dip(recon, separation_m, depth_m=0.25):
     return prof[ia:ib + 1].min() / peak
 
 
+@pytest.mark.slow
 def test_phasor_tells_apart_patches_closer_than_backprojection_does():
     """Two 1 cm patches at 25 cm, 3 cm apart along x (forward model, noise, 24 positions × 168 pixels,
     balanced, the same box): phasor's magnitude dips to ≤ 0.75 of the peaks between them, bp's −∂²/∂w²
@@ -212,6 +214,7 @@ def test_phasor_tells_apart_patches_closer_than_backprojection_does():
     assert dips["phasor"] <= 0.75 < dips["bp"], dips
 
 
+@pytest.mark.slow
 def test_letters_each_at_its_true_depth_by_phasor():
     """Letters I, T, I at 22, 24, 26 cm (30 positions × 336 pixels, noise), ``--method phasor`` with the
     coarse pass: each letter's dominant depth (mode of the surface depths on its footprint) within one

@@ -15,6 +15,9 @@ from nlos_lab.reconstruct.accuracy import dominant_depth, front_depth_under, on_
 from nlos_lab.scenes import LETTERS_DEPTH_M, MANNEQUIN_PARTS, make_scene
 from nlos_lab.simulate import simulate_scan
 
+# module fixtures reconstruct whole simulated scans (seconds each); the fast lane leaves them out
+pytestmark = pytest.mark.slow
+
 
 def test_patch_centre_within_one_fine_voxel():
     """The paper's 2 cm patch at 25 cm, found by the coarse pass and reconstructed on the fine grid.

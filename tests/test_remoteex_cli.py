@@ -33,6 +33,7 @@ def sim_devices(tmp_path):
         yield pty, remoteex, bench
 
 
+@pytest.mark.slow
 def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):
     pty, remoteex, bench = sim_devices
     res = _cli("devices", "probe", "--camera", remoteex)
@@ -68,6 +69,7 @@ def test_probe_and_scan_through_remoteex(tmp_path, sim_devices):
     assert "time_range_s = 2e-10" in res.stderr and "5e-10, 1e-09" in res.stderr, res.stderr  # the SC-1 list
 
 
+@pytest.mark.slow
 def test_a_bad_remoteex_address_is_one_line(tmp_path):
     res = _cli("devices", "probe", "--camera", "remoteex://camera-pc:70000")
     assert res.returncode == 2 and res.stderr.count("\n") == 1

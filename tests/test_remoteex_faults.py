@@ -45,6 +45,7 @@ def cam(sim):
 
 
 # ------------------------------------------------------------------------------------ lost replies
+@pytest.mark.slow
 def test_lost_acqstart_reply_while_acquiring_is_not_resent_and_the_frame_arrives(sim, cam):
     """The reply to AcqStart is lost while the (real-time) acquisition runs: after the timeout the driver
     reconnects, AsyncCommandStatus() shows it active, and the driver waits for it instead of starting
@@ -61,6 +62,7 @@ def test_lost_acqstart_reply_while_acquiring_is_not_resent_and_the_frame_arrives
     assert np.array_equal(frame.image, _expected(frame))
 
 
+@pytest.mark.slow
 def test_lost_acqstart_reply_after_the_acquisition_ended_uses_its_notice(sim, cam):
     """Instant camera: the acquisition ends (its EndAcq notice arrives) but the reply is lost; the driver
     still does not start a second acquisition."""
@@ -70,6 +72,7 @@ def test_lost_acqstart_reply_after_the_acquisition_ended_uses_its_notice(sim, ca
     assert sim.acq_starts - starts == 2 and [f.index for f in frames] == [0, 1]
 
 
+@pytest.mark.slow
 def test_lost_reply_to_a_setting_is_sent_again_only_after_the_status(sim, cam):
     sim.faults.drop_reply_to = "DevParamSet"
     cam.configure(mcp_gain=12)
@@ -78,6 +81,7 @@ def test_lost_reply_to_a_setting_is_sent_again_only_after_the_status(sim, cam):
     assert len(sets) == 2 and sim.requests[sets[0] + 1] == "AsyncCommandStatus()"
 
 
+@pytest.mark.slow
 def test_slow_appstart_waits_for_the_long_timeout(sim):
     sim.app_running = False
     sim.faults.app_start_delay_s = 0.6           # longer than the ordinary reply timeout
@@ -86,6 +90,7 @@ def test_slow_appstart_waits_for_the_long_timeout(sim):
     assert sim.requests.count("AppStart()") == 1
 
 
+@pytest.mark.slow
 def test_appstart_that_never_finishes_is_a_clear_timeout(sim):
     sim.app_running = False
     sim.faults.app_start_delay_s = 1.0
@@ -114,6 +119,7 @@ def test_connection_closed_mid_image_reconnects_and_reacquires_no_partial_frame(
     assert cam.state == "idle"
 
 
+@pytest.mark.slow
 def test_short_transfer_is_dropped_and_the_frame_taken_again(sim, cam):
     sim.faults.short_transfer = 1
     frames = cam.acquire(2)

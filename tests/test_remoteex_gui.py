@@ -2,11 +2,13 @@
 connects the GD-2 (simulated, on a pty) and a Hamamatsu streak system (simulated RemoteEx server) and shows
 the camera's identity and readout."""
 
+import pytest
 from nlos_lab.sim_devices.gd2 import SimGD2
 from nlos_lab.sim_devices.remoteex import SimRemoteEx
 from nlos_lab.sim_devices.serve import start_galvo_servers
 
 
+@pytest.mark.slow
 def test_real_device_panel_connects_a_remoteex_camera(qtbot, window, tmp_path):
     from nlos_lab.geometry import default_setup
     from nlos_lab.io.benchfile import write_bench_description

@@ -157,6 +157,7 @@ def test_a_scaling_table_of_ten_to_the_nine_values_is_refused_before_it_is_read(
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.slow
 def test_a_flood_of_notices_is_kept_bounded():
     notices = "\r".join(f"4,Livemonitor,RingBuffer,{i}" for i in range(100_000))
     server = HostileServer("AppEnd()", None, "cmd", answers={"AcqAcqMonitor(All)": notices + "\r0,AcqAcqMonitor"})

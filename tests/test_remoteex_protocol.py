@@ -229,6 +229,7 @@ def test_open_reads_identity_limits_shape_and_settings():
     assert ranges == pytest.approx((500e-12, 1e-9, 2e-9, 5e-9)) and gains == (0, 63)
 
 
+@pytest.mark.slow
 def test_application_not_started_is_started_with_the_long_timeout():
     script = (ex(b"AppInfo(Version)\r", b"3,AppInfo\r") + [("expect", b"AppStart()\r"), ("silence", 0.4),
                                                              ("send", b"0,AppStart\r")] + OPEN)
@@ -340,6 +341,7 @@ def test_ec7_on_start_stops_waits_for_idle_and_starts_again():
     assert frames[0].index == 1 and server.received.count(b"AcqStart(") == 2
 
 
+@pytest.mark.slow
 def test_lost_acqstart_reply_reconnects_asks_status_and_does_not_start_again():
     """The reply to AcqStart never comes: the driver reconnects both sockets, asks AsyncCommandStatus(),
     sees the acquisition running and waits for it; AcqStart is sent exactly once."""
@@ -353,6 +355,7 @@ def test_lost_acqstart_reply_reconnects_asks_status_and_does_not_start_again():
     assert frames[0].index == 0 and np.array_equal(frames[0].image, rows.T)
 
 
+@pytest.mark.slow
 def test_lost_reply_to_a_read_is_asked_again_after_the_status():
     script = ([("expect", b"AcqStatus()\r"), ("wait_reconnect",)]
               + ex(b"AsyncCommandStatus()\r", b"0,AsyncCommandStatus,0,0,0\r")
@@ -366,6 +369,7 @@ def test_lost_reply_to_a_read_is_asked_again_after_the_status():
     (2, UnknownRequestError, r"EC 2 \(unknown command or parameter\)"),
     (7, CameraBusyError, r"EC 7"),
 ])
+@pytest.mark.slow
 def test_error_codes_become_the_matching_errors(code, cls, match):
     script = ex(b"DevParamSet(TD,MCP Gain,12)\r", f"{code},DevParamSet\r".encode())
 

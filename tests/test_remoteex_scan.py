@@ -33,6 +33,9 @@ from nlos_lab.reconstruct.accuracy import dominant_depth, on_footprint
 from nlos_lab.scan import GroundTruth
 from nlos_lab.scenes import LETTERS_DEPTH_M, make_scene
 
+# module fixtures reconstruct whole simulated scans (seconds each); the fast lane leaves them out
+pytestmark = pytest.mark.slow
+
 PROTOCOL = protocol_text("letters-remoteex", positions=30, lines=4, scene="letters-iti", camera={"time_range_s": 1e-9})
 
 

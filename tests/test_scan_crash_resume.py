@@ -30,6 +30,7 @@ def uninterrupted(tmp_path_factory):
     return read_scan(d / "ref.h5")
 
 
+@pytest.mark.slow
 def test_killed_scan_keeps_its_positions_and_resume_completes_it(tmp_path, uninterrupted):
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "scan.h5"
@@ -75,6 +76,7 @@ def test_killed_scan_keeps_its_positions_and_resume_completes_it(tmp_path, unint
     assert np.array_equal(final.power, uninterrupted.power)
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_different_protocol(tmp_path, uninterrupted):
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "s.h5"

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from protocol_texts import protocol_text
 
 from nlos_lab.io.scanfile import read_scan
@@ -20,6 +21,7 @@ def _limit_file_size():
     resource.setrlimit(resource.RLIMIT_FSIZE, (LIMIT_BYTES, LIMIT_BYTES))
 
 
+@pytest.mark.slow
 def test_a_refused_write_stops_the_scan_and_keeps_what_was_written(tmp_path):
     (tmp_path / "p.toml").write_text(PROTOCOL)
     out = tmp_path / "full.h5"

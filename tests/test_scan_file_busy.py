@@ -2,12 +2,15 @@
 reads, and does not advise finishing it with --resume; scan-wide events print as the scan's, not as a
 position -1."""
 
+import pytest
+
 from nlos_lab.acquisition.events import EventKind, ScanEvent
 from nlos_lab.acquisition.sequencer import ScanRunner
 from nlos_lab.app.cli import main
 from nlos_lab.io.scanfile import _writer_lock, read_scan
 
 
+@pytest.mark.slow
 def test_resuming_a_file_another_process_writes_changes_nothing_and_advises_no_resume(tmp_path, monkeypatch,
                                                                                      capsys):
     out = tmp_path / "night.h5"

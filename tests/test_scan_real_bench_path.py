@@ -26,6 +26,7 @@ def sim_devices(tmp_path):
         yield pty, camera, bridge, bench
 
 
+@pytest.mark.slow
 def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):
     pty, camera, bridge, bench = sim_devices
     (tmp_path / "p.toml").write_text(PROTOCOL)
@@ -38,6 +39,7 @@ def test_scan_with_galvo_camera_and_bench_file(tmp_path, sim_devices):
     assert scan.acquired.all() and scan.images.max() > 100
 
 
+@pytest.mark.slow
 def test_a_real_bench_needs_its_devices_and_description(tmp_path):
     res = subprocess.run([sys.executable, "-m", "nlos_lab", "scan", "--protocol", "preview",
                           "--galvo", "/dev/null", "--out", str(tmp_path / "x.h5")], capture_output=True, text=True)

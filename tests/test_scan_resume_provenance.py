@@ -62,6 +62,7 @@ def _acquired(path) -> int:
         return int(h5["streak/acquired"][()].sum())
 
 
+@pytest.mark.slow
 def test_the_file_records_the_rig_it_was_started_on(partial):
     info = read_resume_info(partial)
     assert info.provenance["simulation_scene"] == SCENE and info.provenance["simulation_seed"] == SEED
@@ -70,6 +71,7 @@ def test_the_file_records_the_rig_it_was_started_on(partial):
     assert (info.acquired, info.positions) == (2, 6)
 
 
+@pytest.mark.slow
 def test_stopped_scan_resumed_equals_an_uninterrupted_one(files, partial, tmp_path, capsys):
     """Resumed with the matching protocol given again (accepted): the remaining positions are rendered from
     the recorded scene and seed on the recorded 336-pixel rig, so the file is the uninterrupted scan's."""
@@ -85,6 +87,7 @@ def test_stopped_scan_resumed_equals_an_uninterrupted_one(files, partial, tmp_pa
     assert np.array_equal(done.ground_truth.points, ref.ground_truth.points)
 
 
+@pytest.mark.slow
 def test_a_script_resumes_on_the_rig_the_file_records(files, partial):
     from nlos_lab.app.scripting import open_sim_bench_to_resume, run_protocol
 
@@ -99,6 +102,7 @@ def test_a_script_resumes_on_the_rig_the_file_records(files, partial):
     (["--protocol", "preview"], "conflicts with the one stored in"),
     ([], None),      # without --sim: the file was made on the simulated rig
 ])
+@pytest.mark.slow
 def test_conflicting_resume_is_refused_in_one_line_and_leaves_the_file(partial, capsys, extra, message):
     args = ["scan", "--resume", str(partial), *extra] + (["--sim"] if extra else [])
     assert main(args) == 2

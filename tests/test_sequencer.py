@@ -9,6 +9,7 @@ import threading
 
 import h5py
 import numpy as np
+import pytest
 from protocol_texts import protocol_text
 
 from nlos_lab.acquisition.calibration import measure_spot
@@ -43,6 +44,7 @@ def accepted_records(bench, events):
     return [accepted[i] for i in sorted(accepted)]
 
 
+@pytest.mark.slow
 def test_scan_completes_and_the_file_is_valid(bench, tmp_path):
     runner, out, events = run(bench, tmp_path / "s.h5")
     assert out.state == "done" and out.acquired == 6
@@ -56,6 +58,7 @@ def test_scan_completes_and_the_file_is_valid(bench, tmp_path):
     np.testing.assert_allclose(lit, runner.protocol.spots_m, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_injected_jitter_is_measured_to_1ps_and_corrected(bench, tmp_path):
     """The stored jitter equals the rig's injected timing offset within 1 ps, and after correcting
     by it the calibration spot sits at its nominal time in every position (within 1 ps)."""
@@ -70,6 +73,7 @@ def test_injected_jitter_is_measured_to_1ps_and_corrected(bench, tmp_path):
         assert abs(m.time_s - scan.jitter_s[i] - spot.time_s) < 1e-12
 
 
+@pytest.mark.slow
 def test_pointing_shift_discards_the_frame_recalibrates_and_retakes(bench, tmp_path):
     """A 3 mm pointing shift on the frame of position 2 (3 reference frames + 2 accepted before it):
     that frame is discarded, a re-calibration and a retake follow, and no position holds shifted data."""
@@ -91,6 +95,7 @@ def test_pointing_shift_discards_the_frame_recalibrates_and_retakes(bench, tmp_p
     assert any("pointing shift" in r for r in reasons) and any("re-calibration after" in r for r in reasons)
 
 
+@pytest.mark.slow
 def test_jitter_beyond_tolerance_is_retaken(tmp_path):
     """With a 0.5 ps tolerance against ~2 ps rms jitter most frames are rejected and retaken; the scan
     pauses with the reason once a position exhausts its retakes, and every accepted position passes."""
@@ -103,6 +108,7 @@ def test_jitter_beyond_tolerance_is_retaken(tmp_path):
         assert "retakes did not pass the calibration checks" in out.reason
 
 
+@pytest.mark.slow
 def test_camera_disconnect_mid_frame_reconnects_and_loses_nothing(bench, tmp_path):
     """The camera drops off the bus halfway through the frame of position 3 and comes back 0.3 s later:
     the runner reconnects, retakes, and the positions recorded before are unchanged."""
@@ -128,6 +134,7 @@ def test_camera_disconnect_mid_frame_reconnects_and_loses_nothing(bench, tmp_pat
         assert np.array_equal(scan.images[i], img)
 
 
+@pytest.mark.slow
 def test_galvo_disconnect_without_return_pauses_with_the_reason(bench, tmp_path):
     """The galvo's link drops and never comes back: the scan pauses naming the device, the positions
     already written stay in a valid file."""
@@ -146,6 +153,7 @@ def test_galvo_disconnect_without_return_pauses_with_the_reason(bench, tmp_path)
     assert scan.acquired.tolist()[:2] == [True, True] and not scan.acquired[2:].any()
 
 
+@pytest.mark.slow
 def test_pause_resume_and_abort_from_another_thread(bench, tmp_path):
     runner = ScanRunner(protocol(n=8), bench, tmp_path / "c.h5", stop_when_paused=False)
     paused = threading.Event()

@@ -30,6 +30,7 @@ def recon(tmp_path_factory):
     return reconstruct(scan, preset("balanced"))
 
 
+@pytest.mark.slow
 def test_each_letter_at_its_true_depth_within_1mm(recon):
     scene = make_scene("letters-iti")
     depths = []

@@ -37,6 +37,7 @@ def tmp(tmp_path):
     return d
 
 
+@pytest.mark.slow
 def test_sigterm_stops_sim_devices_cleanly_and_a_killed_ones_folder_goes_at_the_next_start(tmp, tmp_path):
     proc, log = _start_sim_devices(tmp, tmp_path / "a.log")
     try:
@@ -92,6 +93,7 @@ def test_only_folders_whose_owner_is_gone_are_removed(tmp):
     assert alive.exists() and new_unowned.exists() and other.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_during_a_scan_keeps_the_file_prints_the_resume_command_and_leaves_no_folder(tmp, tmp_path, signum):
     """SIGTERM and Ctrl-C alike: the scan stops after the position being written, says how many positions

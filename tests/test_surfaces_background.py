@@ -18,6 +18,9 @@ from nlos_lab.reconstruct.surfaces import extract_surface, resolution_warning
 from nlos_lab.scenes import Scene, patch, plane
 from nlos_lab.simulate import simulate_scan
 
+# module fixtures reconstruct whole simulated scans (seconds each); the fast lane leaves them out
+pytestmark = pytest.mark.slow
+
 
 def _joined(name, *parts):
     scene = Scene(name, *(np.concatenate([getattr(p, k) for p in parts])

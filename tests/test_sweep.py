@@ -28,6 +28,8 @@ from nlos_lab.reconstruct.sweep import make_tasks, read_rows, scan_names, split_
 from nlos_lab.reconstruct.testing.synthetic import point_scan
 
 pytestmark = [
+    # every test runs a Dask cluster (worker processes) or a sweep through one
+    pytest.mark.slow,
     # distributed's own shutdown chatter (sockets and subprocess pipes it closes late) is not ours to fix
     pytest.mark.filterwarnings("ignore::ResourceWarning:distributed.*"),
     pytest.mark.filterwarnings("ignore::ResourceWarning:tornado.*"),

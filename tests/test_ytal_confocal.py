@@ -76,6 +76,7 @@ def _check_on_lattice(recon, centre, size_m):
     _check_recovered(recon.points, centre, size_m, lateral_tol_m=PITCH_M, margin_m=PITCH_M, min_points=4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("accounts", [True, False])
 def test_confocal_patch_is_recovered_at_its_position(tmp_path, accounts):
     """With t_start counting the first and last bounces, and without (then y-tal's paths are r2 + r3 only,
@@ -88,6 +89,7 @@ def test_confocal_patch_is_recovered_at_its_position(tmp_path, accounts):
     _check_recovered(reconstruct(scan, preset("balanced").with_(method="bp")).points, centre, 0.04)
 
 
+@pytest.mark.slow
 def test_wide_wall_capture_is_searched_over_its_wall(tmp_path):
     """A 1 m relay wall with a 6 cm patch 60 cm away, outside the paper's 40 cm search cube: the coarse pass
     searches a cube as wide as the wall in use (still 50 voxels a side) and finds it, for backprojection (the
@@ -100,6 +102,7 @@ def test_wide_wall_capture_is_searched_over_its_wall(tmp_path):
     _check_recovered(recon.points, centre, 0.06, depth_tol_m=0.006, lateral_tol_m=0.01)
 
 
+@pytest.mark.slow
 def test_converted_capture_reconstructs_from_the_command_line(tmp_path, capsys):
     """``nlos-lab convert`` then ``nlos-lab reconstruct`` on the scan file it wrote."""
     centre = np.array([0.03, -0.02, 0.25])
@@ -114,6 +117,7 @@ def test_converted_capture_reconstructs_from_the_command_line(tmp_path, capsys):
     _check_on_lattice(read_reconstruction(out), centre, 0.04)
 
 
+@pytest.mark.slow
 def test_reconstruct_reads_ytal_captures_directly(tmp_path):
     """`nlos-lab reconstruct` takes a y-tal confocal file as it is, without `convert` first."""
     centre = np.array([0.03, -0.02, 0.25])
