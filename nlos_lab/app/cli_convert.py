@@ -3,7 +3,11 @@
 An nlos-lab scan file in gives a y-tal capture out; a y-tal capture in gives an nlos-lab scan file out; a
 MATLAB capture of the field's public releases (Stanford LCT, Stanford f-k, phasor-field; MATLAB 5.0 or 7.3)
 gives an nlos-lab scan file out, its direct reflection left out as ``--direct-cut`` says (the mapping,
-field by field, is in docs/formats.md). Bad input exits with status 2 and one line on stderr.
+field by field, is in docs/formats.md). A PicoQuant PTU raster scan (one T3 image PTU, or a folder of
+per-point PTU files; told by content) gives an nlos-lab scan file out, with ``--pitch``, ``--time-origin``,
+``--grid``, ``--channel``, ``--bins`` and ``--max-depth`` in place of what its header says or the direct
+reflection shows; a confocal scan file to ``OUT.ptu`` writes a T3 image PTU. Bad input exits with status 2
+and one line on stderr.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ def register(sub) -> None:
                     "Times are converted between metres of path and seconds (t = path / c). A MATLAB capture of "
                     "the Stanford LCT (rect_data, width), Stanford f-k (meas, tofgrid) or phasor-field (data, "
                     "cameraGridPositions, deltaT) releases, MATLAB 5.0 or 7.3, becomes a paired scan file; the "
-                    "format is told by the file's content, not its name.")
+                    "format is told by the file's content, not its name. A PicoQuant PTU raster scan (a T3 image "
+                    "PTU, or a folder of per-point PTU files in name order) becomes a paired scan file; a confocal "
+                    "scan file to OUT.ptu becomes a T3 image PTU.")
     add_arguments(p)
     p.set_defaults(func=run)
 
@@ -42,6 +48,62 @@ def add_arguments(p) -> None:
                         "file to OUT.toml writes HPD-TA .img files (OUT_NNN.img, OUT_bench.toml) and that manifest")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     add_direct_cut_argument(p)
+    ptu = p.add_argument_group("PTU input (a PicoQuant T3 image PTU or a folder of per-point PTU files)")
+    ptu.add_argument("--pitch", dest="pitch_m", metavar="M", type=float, default=None,
+                     help="distance between neighbouring scan points, m (default: the header's ImgHdr_PixResol)")
+    ptu.add_argument("--time-origin", dest="time_origin", metavar="auto|S", type=_time_origin, default="auto",
+                     help="delay time after the sync, s, at which the direct reflection off the wall arrives, for "
+                          "every point; auto (default): each point's own, its histogram's first strong peak")
+    ptu.add_argument("--grid", dest="grid", metavar="LINESxPOINTS", type=_grid, default=None,
+                     help="the scan grid of a folder of per-point files, lines x points per line (default: the "
+                          "files' ImgHdr_PixY x ImgHdr_PixX)")
+    ptu.add_argument("--channel", dest="channel", metavar="N", type=int, default=None,
+                     help="the detector's input channel, 0-based (default: the one channel holding photons)")
+    ptu.add_argument("--bins", dest="n_bins", metavar="N", type=int, default=None,
+                     help="delay bins to read from the sync on (default: through the last photon's bin)")
+    ptu.add_argument("--max-depth", dest="max_depth_m", metavar="M", type=float, default=None,
+                     help="end the time window where light from this far behind the wall arrives, m (default: "
+                          "keep the whole sync period)")
+
+
+PTU_OPTIONS = ("pitch_m", "grid", "channel", "n_bins", "max_depth_m")
+
+
+def _time_origin(text):
+    import argparse
+
+    word = str(text).strip().lower()
+    if word == "auto":
+        return word
+    try:
+        return float(word)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is neither auto nor a delay time in seconds") from None
+
+
+def _grid(text):
+    import argparse
+
+    parts = str(text).lower().replace("×", "x").split("x")
+    try:
+        lines, points = (int(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is not LINESxPOINTS, e.g. 32x32") from None
+    return lines, points
+
+
+def _ptu_options(args) -> dict:
+    return {name: getattr(args, name, None) for name in PTU_OPTIONS} | {
+        "time_origin": getattr(args, "time_origin", "auto")}
+
+
+def _refuse_ptu_options(args, src) -> None:
+    given = [name for name in PTU_OPTIONS if getattr(args, name, None) is not None]
+    if getattr(args, "time_origin", "auto") != "auto":
+        given.append("time_origin")
+    if given:
+        flag = "--" + given[0].removesuffix("_m").replace("n_bins", "bins").replace("_", "-")
+        raise NlosLabError(f"{flag} applies to PTU input only; {src} is not a PTU scan")
 
 
 def _fail(message: str) -> int:
@@ -59,6 +121,7 @@ def _check_path(path: Path, what: str) -> None:
 def run(args) -> int:
     from nlos_lab.io.matcapture import read_mat_capture
     from nlos_lab.io.matfile import KINDS
+    from nlos_lab.io.ptu import is_ptu, read_ptu_scan, write_ptu_scan
     from nlos_lab.io.scanfile import read_scan, write_scan
     from nlos_lab.io.ytal import capture_format, read_ytal, write_ytal
 
@@ -73,12 +136,22 @@ def run(args) -> int:
             raise NlosLabError(f"{dst} already exists; refusing to overwrite it (remove it or add --overwrite)")
         if dst.is_dir():
             raise NlosLabError(f"OUT {dst} is a folder; give a file name")
-        fmt = IMG_SET if src.suffix.lower() == ".toml" else capture_format(src)
+        if src.is_dir() or is_ptu(src):
+            fmt = "PTU folder" if src.is_dir() else "PTU"
+        else:
+            fmt = IMG_SET if src.suffix.lower() == ".toml" else capture_format(src)
+            _refuse_ptu_options(args, src)
         # written beside OUT, read back with the same reader, and only then put in place: a converted file that
         # our own reader would refuse is never left behind (and an existing OUT is untouched until then)
         tmp = dst.with_name(f".{dst.name}.converting")
         tmp.unlink(missing_ok=True)
-        if fmt == IMG_SET:          # a TOML manifest of HPD-TA .img streak images (nlos_lab.io.hpdta_img)
+        if fmt.startswith("PTU"):   # a PicoQuant raster scan (nlos_lab.io.ptu)
+            if dst.suffix.lower() in (".toml", ".ptu"):
+                raise NlosLabError(f"{src} is a PTU scan; it converts to an nlos-lab scan file (.h5)")
+            scan = read_ptu_scan(src, direct_cut=getattr(args, "direct_cut", "auto"), **_ptu_options(args))
+            write_scan(tmp, scan)
+            what, reread = "nlos-lab scan file", read_scan
+        elif fmt == IMG_SET:          # a TOML manifest of HPD-TA .img streak images (nlos_lab.io.hpdta_img)
             from nlos_lab.io.hpdta_img import import_img_set
 
             scan = import_img_set(src)
@@ -104,6 +177,10 @@ def run(args) -> int:
                                    "acquired; an .img set holds complete scans (finish it with scan --resume)")
             export_img_set(scan, tmp, stem=dst.stem, overwrite=args.overwrite)
             what, reread = IMG_SET, import_img_set
+        elif dst.suffix.lower() == ".ptu":       # a confocal scan file out as a T3 image PTU
+            scan = read_scan(src)
+            write_ptu_scan(tmp, scan)
+            what, reread = "T3 image PTU", read_ptu_scan
         else:
             scan = read_scan(src)
             write_ytal(tmp, scan)
@@ -133,6 +210,6 @@ def run(args) -> int:
     print(f"converted {src} ({fmt}) to {dst} ({what}): {shape}, {s.n_bins} bins of {s.time_bin_s * 1e12:.3f} ps "
           f"from {s.time_start_s * 1e9:.4f} ns; read back and checked")
     notes = [bytes(e["reason"]).decode("utf-8", "replace") for e in scan.events if e["kind"] == b"note"]
-    if fmt in KINDS and notes:
+    if (fmt in KINDS or fmt.startswith("PTU")) and notes:
         print(notes[0])
     return 0

@@ -56,6 +56,20 @@ MAX_POWER = 1e6
 MAX_EVENTS = 10_000_000
 """Calibration events recorded in a scan file (a few per position)."""
 
+PTU_PITCH_M = (1e-5, 1.0)
+"""Scan pitch of a PTU raster scan (m): from 10 µm (finer than any galvo step on a relay wall) to 1 m. A PTU
+header's pixel size (``ImgHdr_PixResol``, µm) outside it is no relay-wall scan, e.g. the 1 µm that ptufile
+writes when nobody gave one: the pitch must then be given."""
+
+MAX_PTU_RECORDS = 2**31
+"""TTTR records of one PTU file (4 bytes each: 8 GiB); a header declaring more is refused before reading."""
+
+MAX_PTU_CHANNELS = 64
+"""Detector channels of a T3 record (GenericT3 holds 63 plus the sync)."""
+
+MAX_PTU_BINS = 32_768
+"""Delay-time bins of a T3 record (15 bits in GenericT3 and HydraHarp T3)."""
+
 def _name(item: str, origin: str | None) -> str:
     return f"{origin}: {item}" if origin else item
 
