@@ -40,10 +40,10 @@ def raster(tmp_path):
 
 def test_image_ptu_gives_grid_pitch_counts_and_direct_reflection_times(raster):
     """The header's 3 lines × 4 points of 5 mm become a raster centred on the wall's origin (line by line, each
-    along x); each point's time origin is its direct peak (within one bin); with no cut the counts are the
-    file's, bin for bin."""
+    along x); each point's time origin is its direct peak (within one bin); with no cut and no window end the
+    counts are the file's, bin for bin."""
     path, counts, t0 = raster
-    scan = read_ptu_scan(path, direct_cut="none")
+    scan = read_ptu_scan(path, direct_cut="none", max_depth_m=None)
     assert scan.is_paired and scan.images.shape == (12, 1, 400)
     np.testing.assert_array_equal(scan.images[:, 0, :], counts.reshape(12, 400))
     spots = scan.setup.laser_spots
@@ -62,7 +62,7 @@ def test_load_capture_tells_a_ptu_by_content(raster, tmp_path):
     renamed = tmp_path / "looks_like.h5"
     renamed.write_bytes(path.read_bytes())
     scan = load_capture(renamed, direct_cut="none")
-    np.testing.assert_array_equal(scan.images[:, 0, :], counts.reshape(12, 400))
+    np.testing.assert_array_equal(scan.images, read_ptu_scan(path, direct_cut="none").images)
 
 
 def test_overrides_replace_pitch_and_time_origin(raster):
@@ -93,7 +93,7 @@ def test_folder_of_point_files_in_name_order(tmp_path):
                         pixel_resolution=8000.0, tags={"HW_InpChannels": 1})
     with pytest.raises(NlosLabError, match="give the grid"):
         read_ptu_scan(folder)
-    scan = read_ptu_scan(folder, grid=(2, 3), n_bins=300, direct_cut="none")
+    scan = read_ptu_scan(folder, grid=(2, 3), n_bins=300, direct_cut="none", max_depth_m=None)
     np.testing.assert_array_equal(scan.images[:, 0, :], hist)
     assert np.ptp(scan.setup.laser_spots[:, 0]) == pytest.approx(2 * 8e-3)
     assert np.max(np.abs(time_origins_s(scan) - t0)) < BIN_S
@@ -167,7 +167,7 @@ def test_truncated_and_garbage_ptu_are_refused_in_one_line(tmp_path, raster, cap
 def test_convert_ptu_to_scan_file_and_back(tmp_path, raster, capsys):
     path, counts, _ = raster
     h5 = tmp_path / "scan.h5"
-    assert main(["convert", str(path), str(h5), "--direct-cut", "none"]) == 0
+    assert main(["convert", str(path), str(h5), "--direct-cut", "none", "--max-depth", "none"]) == 0
     ptu = tmp_path / "again.ptu"
     assert main(["convert", str(h5), str(ptu)]) == 0
     back = read_ptu_scan(ptu)

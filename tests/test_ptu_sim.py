@@ -72,9 +72,10 @@ def test_too_many_photons_for_the_dwell_are_refused(tmp_path):
 @pytest.mark.slow
 def test_convert_then_reconstruct_recovers_the_letters(rig, tmp_path):
     """`nlos-lab convert` of the rig's PTU, then `nlos-lab reconstruct`: each letter's surface points lie on its
-    footprint within one depth sample of its depth (22, 24, 26 cm). The window ends 60 cm behind the wall."""
+    footprint within one depth sample of its depth (22, 24, 26 cm), on the window the reader chose by itself
+    (its end 0.25 m past the last return above the dark counts, not the whole 25 ns sync period)."""
     scan = tmp_path / "scan.h5"
-    assert main(["convert", str(rig.path), str(scan), "--max-depth", "0.6"]) == 0
+    assert main(["convert", str(rig.path), str(scan)]) == 0
     recon = tmp_path / "recon.h5"
     assert main(["reconstruct", str(scan), "--out", str(recon)]) == 0
     rec = read_reconstruction(recon)

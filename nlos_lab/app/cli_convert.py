@@ -61,12 +61,25 @@ def add_arguments(p) -> None:
                      help="the detector's input channel, 0-based (default: the one channel holding photons)")
     ptu.add_argument("--bins", dest="n_bins", metavar="N", type=int, default=None,
                      help="delay bins to read from the sync on (default: through the last photon's bin)")
-    ptu.add_argument("--max-depth", dest="max_depth_m", metavar="M", type=float, default=None,
-                     help="end the time window where light from this far behind the wall arrives, m (default: "
-                          "keep the whole sync period)")
+    ptu.add_argument("--max-depth", dest="max_depth_m", metavar="M", type=_max_depth, default="auto",
+                     help="end the time window where light from this far behind the wall arrives, m; auto "
+                          "(default): 0.25 m past the last return above the dark-count background; none: keep "
+                          "the whole sync period")
 
 
 PTU_OPTIONS = ("pitch_m", "grid", "channel", "n_bins", "max_depth_m")
+
+
+def _max_depth(text):
+    import argparse
+
+    word = str(text).strip().lower()
+    if word in ("auto", "none"):
+        return None if word == "none" else word
+    try:
+        return float(word)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is neither auto, none nor a distance in metres") from None
 
 
 def _time_origin(text):
@@ -98,7 +111,8 @@ def _ptu_options(args) -> dict:
 
 
 def _refuse_ptu_options(args, src) -> None:
-    given = [name for name in PTU_OPTIONS if getattr(args, name, None) is not None]
+    defaults = {"max_depth_m": "auto"}
+    given = [name for name in PTU_OPTIONS if getattr(args, name, None) not in (None, defaults.get(name))]
     if getattr(args, "time_origin", "auto") != "auto":
         given.append("time_origin")
     if given:

@@ -244,6 +244,36 @@ def direct_reflection_times(counts: np.ndarray, bin_s: float) -> tuple[np.ndarra
     return times, found
 
 
+RETURN_MARGIN_M = 0.25
+"""How far past the last detected return (m of depth behind the wall) the automatic window keeps."""
+RETURN_SIGMAS = 6.0
+"""A bin of the summed histogram holds a return when it exceeds the background by this many of its Poisson
+standard deviations (smoothed over :data:`RETURN_SMOOTH_BINS`)."""
+RETURN_SMOOTH_BINS = 8
+
+
+def returns_end_bin(counts: np.ndarray) -> int | None:
+    """The last delay bin of ``counts`` (points, bins), direct reflection already cut, where the points' summed
+    histogram still shows light above the background; None when no bin does.
+
+    The background is the mean of the summed histogram's last quarter (a sync period ends far beyond any
+    hidden scene, so its tail holds dark counts and afterpulses only; with a fraction of a count per bin its
+    median would be 0); a bin holds a return when the sum over
+    :data:`RETURN_SMOOTH_BINS` bins exceeds that background by :data:`RETURN_SIGMAS` Poisson deviations.
+    """
+    total = np.asarray(counts, dtype=np.float64).sum(axis=0)
+    n = total.size
+    if n < 4 * RETURN_SMOOTH_BINS:
+        return None
+    background = float(np.mean(total[-(n // 4):]))
+    window = np.convolve(total, np.ones(RETURN_SMOOTH_BINS), mode="valid")       # bins k .. k + smooth - 1
+    expected = background * RETURN_SMOOTH_BINS
+    above = np.flatnonzero(window > expected + RETURN_SIGMAS * math.sqrt(max(expected, 1.0)))
+    if above.size == 0:
+        return None
+    return int(above[-1] + RETURN_SMOOTH_BINS - 1)
+
+
 def time_origins_s(scan: Scan) -> np.ndarray:
     """Each point's time origin as :func:`read_ptu_scan` placed it: the delay time (s, from the sync) at which
     its direct reflection arrives, i.e. ``jitter_s + (r1 + r4) / c``."""
@@ -385,7 +415,8 @@ def _check_grid(grid):
 
 def read_ptu_scan(path_or_folder, *, pitch_m: float | None = None, time_origin="auto", direct_cut="auto",
                   grid=None, channel: int | None = None, n_bins: int | None = None,
-                  max_depth_m: float | None = None, origin_distance_m: float = VIRTUAL_ORIGIN_DISTANCE_M) -> Scan:
+                  max_depth_m: float | str | None = "auto",
+                  origin_distance_m: float = VIRTUAL_ORIGIN_DISTANCE_M) -> Scan:
     """A PTU raster scan (one T3 image PTU, or a folder of per-point PTU files) as a paired confocal Scan.
 
     ``pitch_m``: distance between neighbouring scan points (default: the header's ``ImgHdr_PixResol``).
@@ -396,10 +427,12 @@ def read_ptu_scan(path_or_folder, *, pitch_m: float | None = None, time_origin="
     ``grid``: (lines, points per line) of a folder (default: its files' ``ImgHdr_PixY``, ``ImgHdr_PixX``).
     ``channel``: the detector's input channel (default: the one channel with photons). ``n_bins``: delay
     bins to decode (default: through the last photon's). ``max_depth_m``: end the time window where light
-    from that far behind the wall arrives at the latest point (default: keep every bin of the sync period,
-    which can reach metres past any room). ``origin_distance_m``: where the confocal scanner is
-    placed, in front of the lattice's centre (only r1 + r4 of the geometry depends on it, and the time
-    offsets cancel it). Refuses a truncated, damaged or unsuitable PTU in one line.
+    from that far behind the wall arrives at the latest point; ``"auto"`` (default): :data:`RETURN_MARGIN_M`
+    past the last light the points' summed histogram shows above its background (:func:`returns_end_bin`),
+    since the sync period reaches metres past any room and the far bins hold dark counts only, which the
+    confocal methods' radiometric weighting amplifies most; None keeps every bin. ``origin_distance_m``: where
+    the confocal scanner is placed, in front of the lattice's centre (only r1 + r4 of the geometry depends on
+    it, and the time offsets cancel it). Refuses a truncated, damaged or unsuitable PTU in one line.
     """
     path = Path(path_or_folder)
     rule = parse_direct_cut(direct_cut)
@@ -410,7 +443,11 @@ def read_ptu_scan(path_or_folder, *, pitch_m: float | None = None, time_origin="
         L.check_count(InvalidParameterError, "number of delay bins", int(n_bins), L.MAX_PTU_BINS)
     L.check_range(InvalidParameterError, "origin distance (m)", origin_distance_m, 0, L.COORDINATE_LIMIT_M / 2,
                   lo_open=True)
-    if max_depth_m is not None:
+    if isinstance(max_depth_m, str):
+        if max_depth_m.strip().lower() != "auto":
+            raise InvalidParameterError(f"max depth {max_depth_m[:40]!r} is not auto, none or a distance (m)")
+        max_depth_m = "auto"
+    elif max_depth_m is not None:
         L.check_range(InvalidParameterError, "max depth (m)", max_depth_m, 0, L.COORDINATE_LIMIT_M, lo_open=True)
     if path.is_dir():
         files = ptu_folder_files(path)
@@ -509,6 +546,21 @@ def _scan(p: _Ptu, counts: np.ndarray, what: str, *, pitch_m, time_origin, rule,
             why = f"auto: {why}"
         elif rule != "none":
             cut, why = int(rule), f"{rule} bins as asked"
+    window_note = ""
+    if max_depth_m == "auto" and own:
+        max_depth_m = None              # nlos-lab's own file: the window it recorded
+    if max_depth_m == "auto":
+        end = returns_end_bin(flat[:, cut:])
+        if end is None:
+            max_depth_m = None
+            window_note = "; window: every bin (no return above the background)"
+        else:
+            last_return_s = time_start + (cut + end + 1) * p.bin_s
+            t = int(np.clip(math.ceil((last_return_s + 2 * RETURN_MARGIN_M / C_M_PER_S - time_start) / p.bin_s),
+                            cut + 1, t))
+            flat = flat[:, :t]
+            max_depth_m = None
+            window_note = f"; window: auto, {t} bins ({RETURN_MARGIN_M:g} m past the last return)"
     if max_depth_m is not None:
         # bin k holds path c·(time_start + k·bin − jitter); light from max_depth behind the wall has at most
         # r1 + r4 + 2·max_depth, and the time response spreads it by a few FWHM
@@ -537,7 +589,8 @@ def _scan(p: _Ptu, counts: np.ndarray, what: str, *, pitch_m, time_origin, rule,
         L.check_setup(MalformedItemError, setup, origin=str(path))
     except (InvalidParameterError, MalformedItemError) as err:
         raise MalformedItemError(f"{path}: the scan's geometry is not usable: {err}") from err
-    note = f"ptu {ny}x{nx}, pitch {pitch * 1e3:.4g} mm, t0 {how}; direct: first {cut} of {t} bins cut ({why})"
+    note = (f"ptu {ny}x{nx}, pitch {pitch * 1e3:.4g} mm, t0 {how}; direct: first {cut} of {t} bins cut ({why})"
+            + window_note)
     return Scan(setup=setup, images=np.ascontiguousarray(images), acquired=acquired, jitter_s=jitter,
                 power=np.ones(n), events=_note(note), layout="paired",
                 software_version=str(tags.get("CreatorSW_Name", ""))[:80])
