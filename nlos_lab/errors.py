@@ -186,5 +186,28 @@ class AcquisitionAbortedError(DeviceStateError):
         self.frames = list(frames)
 
 
+class TcspcDataError(DeviceError):
+    """A time-resolved detector measured a histogram that cannot be trusted; ``histogram`` holds it, with its
+    ``warnings``, for a log or a figure (never for a scan file)."""
+
+    def __init__(self, message: str, histogram=None):
+        super().__init__(message)
+        self.histogram = histogram
+
+
+class CountRateTooHighError(TcspcDataError):
+    """The detector channel counted faster than the unit can time (pile-up, dead time): the histogram is
+    distorted; the position can be retaken, e.g. at lower laser power."""
+
+
+class FifoOverrunError(CountRateTooHighError):
+    """The TCSPC unit's event buffer overflowed during the dwell: photons were dropped; retake."""
+
+
+class SyncLostError(TcspcDataError):
+    """The sync (the laser's reference pulse) stopped or ran faster than the unit takes during the dwell: the
+    photons' times since the sync are unknown."""
+
+
 class SequencerError(NlosLabError):
     """A scan could not be run or resumed."""

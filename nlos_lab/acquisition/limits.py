@@ -158,6 +158,84 @@ def camera_limits_for_model(model: str | None) -> DeviceLimits:
     return DEFAULT_CAMERA_LIMITS
 
 
+# ------------------------------------------------------------------------------------------ TCSPC units
+def binned_widths_s(base_resolution_s: float, max_binning: int) -> tuple[float, ...]:
+    """The bin widths of a PicoQuant unit: its base resolution times 2**k, k = 0 ... ``max_binning``."""
+    return tuple(base_resolution_s * 2.0 ** k for k in range(max_binning + 1))
+
+
+_SNAPI = "snAPI 1.2.5 docstrings (Device.set*)"
+_DWELL = Limit("dwell_s", "s", 1e-3, 3600.0,
+               source="snAPI histogram.measure takes acqTime in whole ms; at most an hour per position is ours")
+
+MULTIHARP_150_LIMITS = DeviceLimits("PicoQuant MultiHarp 150/160", (
+    Limit("bin_width_s", "s", choices=binned_widths_s(5e-12, 24),
+          source=f"{_SNAPI}, setBinning 0-24: base resolution x 2**binning; 5 ps for 150 P / 160 (150 N: 80 ps), "
+                 "replaced at open by the unit's BaseResolution"),
+    Limit("sync_divider", "", choices=(1, 2, 4, 8, 16), source=f"{_SNAPI}, setSyncDiv"),
+    Limit("discriminator", "", choices=("edge",), source=f"{_SNAPI}: edge triggers only (setSyncEdgeTrig)"),
+    Limit("sync_level_v", "V", -1.2, 1.2, source=f"{_SNAPI}, setSyncEdgeTrig: -1200 ... 1200 mV"),
+    Limit("input_level_v", "V", -1.2, 1.2, source=f"{_SNAPI}, setInputEdgeTrig: -1200 ... 1200 mV"),
+    Limit("sync_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setSyncChannelOffset: +-99999 ps"),
+    Limit("input_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setInputChannelOffset: +-99999 ps"),
+    Limit("channel", "channel", 1, 64, integer=True,
+          source="MultiHarp 150: 4-16 inputs, 160: up to 64 (check); narrowed at open to the unit's NumChans"),
+    Limit("sync_rate_hz", "Hz", 0.0, 78e6, source=f"{_SNAPI}, setSyncDiv: keep the divided sync below 78 MHz"),
+    Limit("count_rate_hz", "Hz", 0.0, 78e6,
+          source="MultiHarp 150 manual: about 78 Mcps per input (check against the unit's manual)"),
+    _DWELL,
+))
+"""PicoQuant MultiHarp 150 / 160 (edge-triggered inputs)."""
+
+HYDRAHARP_400_LIMITS = DeviceLimits("PicoQuant HydraHarp 400", (
+    Limit("bin_width_s", "s", choices=binned_widths_s(1e-12, 26),
+          source=f"{_SNAPI}, setBinning 0-26 on HH400: 1 ps x 2**binning"),
+    Limit("sync_divider", "", choices=(1, 2, 4, 8, 16), source=f"{_SNAPI}, setSyncDiv"),
+    Limit("discriminator", "", choices=("cfd",), source=f"{_SNAPI}: constant-fraction inputs (setSyncCFD)"),
+    Limit("sync_level_v", "V", 0.0, 1.0, source=f"{_SNAPI}, setSyncCFD on HH400: discriminator 0 ... 1000 mV"),
+    Limit("input_level_v", "V", 0.0, 1.0, source=f"{_SNAPI}, setInputCFD on HH400: discriminator 0 ... 1000 mV"),
+    Limit("sync_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setSyncChannelOffset: +-99999 ps"),
+    Limit("input_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setInputChannelOffset: +-99999 ps"),
+    Limit("channel", "channel", 1, 8, integer=True, source="HydraHarp 400: 2-8 inputs; narrowed at open"),
+    Limit("sync_rate_hz", "Hz", 0.0, 12.5e6,
+          source="HydraHarp 400 manual: 12.5 MHz after the divider in T3 (unchecked)"),
+    Limit("count_rate_hz", "Hz", 0.0, 12.5e6, source="HydraHarp 400 manual: 12.5 Mcps per input (unchecked)"),
+    _DWELL,
+))
+"""PicoQuant HydraHarp 400 (constant-fraction discriminators)."""
+
+PICOHARP_330_LIMITS = DeviceLimits("PicoQuant PicoHarp 330", (
+    Limit("bin_width_s", "s", choices=binned_widths_s(1e-12, 24),
+          source=f"{_SNAPI}, setBinning 0-24 on PH330: 1 ps x 2**binning"),
+    Limit("sync_divider", "", choices=(1, 2, 4, 8), source=f"{_SNAPI}, setSyncDiv on PH330"),
+    Limit("discriminator", "", choices=("edge",), source=f"{_SNAPI}: the PH330's CFD mode is not driven here"),
+    Limit("sync_level_v", "V", -1.5, 1.5, source=f"{_SNAPI}, setSyncEdgeTrig on PH330: -1500 ... 1500 mV"),
+    Limit("input_level_v", "V", -1.5, 1.5, source=f"{_SNAPI}, setInputEdgeTrig on PH330: -1500 ... 1500 mV"),
+    Limit("sync_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setSyncChannelOffset: +-99999 ps"),
+    Limit("input_offset_s", "s", -99.999e-9, 99.999e-9, source=f"{_SNAPI}, setInputChannelOffset: +-99999 ps"),
+    Limit("channel", "channel", 1, 4, integer=True, source="PicoHarp 330: 1-4 inputs (check); narrowed at open"),
+    Limit("sync_rate_hz", "Hz", 0.0, 80e6, source="PicoHarp 330 manual: 80 MHz after the divider (unchecked)"),
+    Limit("count_rate_hz", "Hz", 0.0, 80e6, source="PicoHarp 330 manual: 80 Mcps per input (unchecked)"),
+    _DWELL,
+))
+"""PicoQuant PicoHarp 330 (edge triggers)."""
+
+PTU_REPLAY_LIMITS = MULTIHARP_150_LIMITS.narrowed(
+    "PicoQuant PTU file replay",
+    bin_width_s={"choices": binned_widths_s(1e-12, 24),
+                 "source": "replaced at open by the file's resolution x 2**k, k = 0 ... 15 (whole bins only)"},
+    sync_divider={"choices": (1,), "source": "replaced at open by the divider the file was recorded with"},
+    channel={"source": "narrowed at open to the file's input channels"},
+    count_rate_hz={"maximum": math.inf, "source": "a recording is replayed as it was: no count-rate limit"},
+    sync_rate_hz={"maximum": math.inf, "source": "a recording is replayed as it was: no sync-rate limit"},
+)
+"""A PTU recording replayed through snAPI's file device; levels and offsets are kept but act on nothing."""
+
+TCSPC_LIMITS_BY_MODEL = {"MultiHarp": MULTIHARP_150_LIMITS, "HydraHarp 400": HYDRAHARP_400_LIMITS,
+                         "PicoHarp 330": PICOHARP_330_LIMITS}
+"""A unit's table by the start of the model name it reports (snAPI's deviceConfig ``Model``)."""
+
+
 # ------------------------------------------------------------------------------------------ checks
 def _number(value) -> bool:
     return not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)

@@ -2,7 +2,8 @@
 
 - :mod:`~nlos_lab.acquisition.devices.base`: :class:`Identity`, :class:`Device` (life cycle, lock, refusals);
 - :mod:`~nlos_lab.acquisition.devices.galvo`: :class:`GalvoScanner` and what it reports;
-- :mod:`~nlos_lab.acquisition.devices.camera`: :class:`StreakCamera`, :class:`CameraSettings`, :class:`Frame`.
+- :mod:`~nlos_lab.acquisition.devices.camera`: :class:`StreakCamera`, :class:`CameraSettings`, :class:`Frame`;
+- :mod:`~nlos_lab.acquisition.devices.tcspc`: :class:`TimeResolvedDetector` (a TCSPC unit), :class:`TcspcHistogram`.
 
 Public methods validate their arguments (against :mod:`nlos_lab.acquisition.limits`) and keep state, then
 call the implementation's abstract hooks (``_do_*``). Real drivers (``drivers/``) and simulated devices
@@ -24,15 +25,26 @@ from nlos_lab.acquisition.devices.camera import (
     validate_camera_setting,
 )
 from nlos_lab.acquisition.devices.galvo import CODE_MAX, CODE_MIN, GalvoMove, GalvoScanner, GalvoStatus
+from nlos_lab.acquisition.devices.tcspc import (
+    TCSPC_SETTING_NAMES,
+    TcspcHistogram,
+    TcspcRates,
+    TcspcSettings,
+    TcspcStatus,
+    TcspcWarning,
+    TimeResolvedDetector,
+)
 from nlos_lab.errors import (
     AcquisitionAbortedError,
     CameraBusyError,
     CameraDisconnectedError,
     CameraValueRefusedError,
+    CountRateTooHighError,
     DeviceDisconnectedError,
     DeviceProtocolError,
     DeviceRefusedError,
     DeviceStateError,
+    FifoOverrunError,
     FrameTransferError,
     GalvoBusyError,
     GalvoCommandError,
@@ -41,6 +53,8 @@ from nlos_lab.errors import (
     LimitError,
     NotArmedError,
     NoTriggerError,
+    SyncLostError,
+    TcspcDataError,
     TubeProtectionError,
     UnknownRequestError,
 )
@@ -54,4 +68,6 @@ __all__ = [
     "GalvoOptics", "GalvoResetError", "GalvoScanner", "GalvoStatus", "Identity", "InvalidParameterError",
     "LimitError", "NoTriggerError", "NotArmedError", "StreakCamera", "TriggerMode", "TubeProtectionError",
     "UnknownRequestError", "default_optics", "validate_camera_setting",
+    "TCSPC_SETTING_NAMES", "CountRateTooHighError", "FifoOverrunError", "SyncLostError", "TcspcDataError",
+    "TcspcHistogram", "TcspcRates", "TcspcSettings", "TcspcStatus", "TcspcWarning", "TimeResolvedDetector",
 ]
