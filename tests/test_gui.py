@@ -138,6 +138,18 @@ def test_an_invalid_protocol_file_is_shown_in_the_window_without_a_traceback(qtb
     no_traceback(window)
 
 
+def test_a_shipped_confocal_protocol_is_refused_by_the_window_with_the_command_that_runs_it(qtbot, window):
+    """The window drives streak cameras only: picking a confocal raster (a SPAD and a TCSPC unit) from the
+    shipped list says so in the banner and names the command line that runs it, instead of failing on the
+    streak settings it does not have."""
+    assert not window.load_protocol("confocal-32")
+    assert window.banner.isVisible() and window.banner.level == "error"
+    text = window.banner.plain_text()
+    assert "confocal raster" in text and "nlos-lab scan --protocol confocal-32 --sim --tcspc" in text
+    assert window.protocol is None and not window.run_panel.start_btn.isEnabled()
+    no_traceback(window)
+
+
 def nominal_bench_file(path, n_pixels=672, n_bins=512):
     """A bench description of the paper's nominal bench (what a real session must now be given explicitly)."""
     from nlos_lab.geometry import default_setup
@@ -305,8 +317,12 @@ def test_real_devices_panel_connects_to_a_rig_served_by_sim_devices(qtbot, windo
         d.disconnect_btn.click()
         # the worker's "disconnected" signal reaches the window through the event queue, after the session
         # already reads as disconnected: wait for the window to show it
-        qtbot.waitUntil(lambda: not window.session.is_connected and not window.session.device_busy
-                        and d.galvo_light.state == "off" and d.connect_btn.isEnabled(), timeout=WAIT_MS)
+        def shown_disconnected():
+            state = {"connected": window.session.is_connected, "busy": window.session.device_busy,
+                     "galvo light": d.galvo_light.state, "connect enabled": d.connect_btn.isEnabled()}
+            assert state == {"connected": False, "busy": False, "galvo light": "off", "connect enabled": True}, state
+
+        qtbot.waitUntil(shown_disconnected, timeout=WAIT_MS)
     finally:
         rig.stop()
 

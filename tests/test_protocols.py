@@ -56,5 +56,6 @@ def test_bad_protocols_are_refused_with_a_clear_message(text, message):
 
 
 def test_missing_protocol_file_lists_the_shipped_ones(tmp_path):
-    with pytest.raises(ProtocolFileError, match="does not exist .shipped protocols: letters-depth, paper-60, preview"):
+    shipped = "confocal-32, confocal-64, letters-depth, paper-60, preview"
+    with pytest.raises(ProtocolFileError, match=f"does not exist .shipped protocols: {shipped}"):
         load_protocol(tmp_path / "nope.toml")

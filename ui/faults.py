@@ -13,6 +13,8 @@ _WHAT = {
     DeviceRole.CAMERA: ("camera", "stopped answering", "Reconnect it"),
     DeviceRole.GALVO: ("galvo", "stopped answering (its link dropped or a servo is stuck)",
                        "Fix the cause (cable, power, a blocked mirror)"),
+    DeviceRole.DETECTOR: ("detector", "stopped answering or counted beyond its limits",
+                          "Check its cable, its sync input and the light on it"),
 }
 
 

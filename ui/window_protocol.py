@@ -12,7 +12,7 @@ from nlos_lab.ui.errors import describe_error
 from nlos_lab.ui.panels import unique_path
 from PySide6 import QtCore
 
-from nlos_lab.acquisition.protocols import Protocol, load_protocol
+from nlos_lab.acquisition.protocols import ConfocalProtocol, Protocol, load_protocol
 from nlos_lab.errors import NlosLabError
 
 
@@ -41,6 +41,11 @@ class ProtocolRoom(QtCore.QObject):
             if not path_or_name:
                 raise NlosLabError("no protocol file given: pick a shipped protocol or open a .toml file")
             protocol = load_protocol(path_or_name, camera_limits=self._camera_limits())
+            if isinstance(protocol, ConfocalProtocol):
+                raise NlosLabError(
+                    f"{protocol.name} is a confocal raster for a SPAD and a TCSPC unit; the window runs streak-camera "
+                    f"scans only. Run it from the command line: nlos-lab scan --protocol {path_or_name} --sim "
+                    "--tcspc ptu:RECORDING.ptu (or --tcspc picoquant:SERIAL on a real bench)")
         except Exception as err:  # noqa: BLE001 - shown in the window
             self.protocol = None
             win.protocol_panel.show_protocol(None)

@@ -9,6 +9,12 @@ it is made, so a request that cannot be opened is refused, with what is wrong, b
   time rows and noise), to finish it;
 * :class:`RealBenchSpec`: real devices by address, and the bench's measured geometry from exactly one source:
   a bench description file, an earlier scan file of this bench, or the values themselves.
+* :class:`SimConfocalSpec`: the simulated GD-2 as a confocal scanner plus a time-resolved detector by address
+  (``ptu:PATH``: a recording replayed through snAPI's file device, or ``picoquant:SERIAL``).
+
+A real bench with a time-resolved detector instead of a camera is a :class:`RealBenchSpec` with ``tcspc`` set
+(``"picoquant:SERIAL"`` or ``"ptu:PATH"``): a confocal bench, whose geometry (the scanner, the time origin) comes
+from the same sources.
 
 Only the model and the bench-file format here (no device, no sequencer): the simulators build their rig from a
 :class:`SimRigSpec` too.
@@ -16,6 +22,7 @@ Only the model and the bench-file format here (no device, no sequencer): the sim
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +33,8 @@ from nlos_lab.io.benchfile import BenchDescription
 from nlos_lab.noise import NoiseModel
 from nlos_lab.scenes import Scene
 
+TCSPC_SCHEMES = ("picoquant:", "ptu:")
+"""How a time-resolved detector's address begins (``nlos_lab.drivers.tcspc`` parses the rest)."""
 TRANSPORTS = ("pty", "tcp")
 """How the simulated GD-2 is reached: its pseudo-terminal, or its TCP socket (``socket://127.0.0.1:PORT``)."""
 PIXEL_RANGE = (1, 65535)
@@ -37,6 +46,15 @@ a few rows before the scene's light)."""
 def _check_transport(transport: str) -> None:
     if transport not in TRANSPORTS:
         raise InvalidParameterError(f"transport must be 'pty' or 'tcp', got {transport!r}")
+
+
+def check_tcspc_address(address, name: str = "tcspc") -> str:
+    """A time-resolved detector's address: ``picoquant:SERIAL``, ``picoquant:`` or ``ptu:PATH``."""
+    if not isinstance(address, str) or not address.strip().lower().startswith(TCSPC_SCHEMES) \
+            or address.strip().lower() == "ptu:":
+        raise InvalidParameterError(f"{name} must be picoquant:SERIAL, picoquant: (the only unit) or ptu:PATH (a "
+                                    f"PTU recording), got {address!r}")
+    return address.strip()
 
 
 def check_camera_size(n_pixels, n_bins, *, pixels_name: str = "n_pixels", bins_name: str = "n_bins") -> None:
@@ -102,9 +120,15 @@ class RealBenchSpec:
     geometry: BenchDescription | None = None
     camera_sim: str | None = None
     camera_backend: object = None
+    tcspc: str = ""
+    """A time-resolved detector's address instead of ``camera``: a confocal bench (see the module docstring)."""
 
     def __post_init__(self):
-        missing = [n for n, v in (("galvo", self.galvo), ("camera", self.camera)) if not v]
+        if self.camera and self.tcspc:
+            raise InvalidParameterError("a bench has a camera or a time-resolved detector (tcspc), not both")
+        if self.tcspc:
+            check_tcspc_address(self.tcspc)
+        missing = [n for n, v in (("galvo", self.galvo), ("camera or tcspc", self.camera or self.tcspc)) if not v]
         if missing:
             raise InvalidParameterError(f"a real bench needs {' and '.join(missing)} (or SimRigSpec for the "
                                         "simulated rig)")
@@ -122,5 +146,36 @@ class RealBenchSpec:
                                         f"calibration_spot[, dark_counts_per_bin]), got {type(self.geometry).__name__}")
 
 
-BenchSpec = SimRigSpec | ResumedRigSpec | RealBenchSpec
+@dataclass(frozen=True)
+class SimConfocalSpec:
+    """The simulated GD-2 as a confocal scanner at ``scanner_m`` (aimed at the wall's origin) plus the
+    time-resolved detector at ``tcspc`` (``ptu:PATH`` replays a recording, e.g. one written by
+    :mod:`nlos_lab.sim_devices.confocal_photons`, whose defaults these are): ``time_origin_s`` is the path time
+    at the sync's delay 0 (minus the recording's sync delay), ``fwhm_s`` the detector's time response,
+    ``scene`` the scene the recording shows (recorded in the scan file), the GD-2 reached over ``transport``."""
+
+    tcspc: str
+    scanner_m: tuple[float, float, float] = (0.0, 0.0, 0.5)
+    time_origin_s: float = 0.0
+    fwhm_s: float = 30e-12
+    scene: str = ""
+    transport: str = "pty"
+
+    def __post_init__(self):
+        check_tcspc_address(self.tcspc)
+        pos = tuple(self.scanner_m) if isinstance(self.scanner_m, tuple | list) else ()
+        if len(pos) != 3 or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                                    for v in pos) or pos[2] <= 0:
+            raise InvalidParameterError(f"scanner_m must be (x, y, z) in metres with z > 0 (in front of the wall), "
+                                        f"got {self.scanner_m!r}")
+        for name, value, lo, hi in (("time_origin_s", self.time_origin_s, -1e-6, 1e-6),
+                                    ("fwhm_s", self.fwhm_s, 1e-13, 1e-9)):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not lo <= value <= hi:
+                raise InvalidParameterError(f"{name} must be a number {lo:g} ... {hi:g} s, got {value!r}")
+        if not isinstance(self.scene, str):
+            raise InvalidParameterError(f"scene must be a scene name, got {self.scene!r}")
+        _check_transport(self.transport)
+
+
+BenchSpec = SimRigSpec | ResumedRigSpec | RealBenchSpec | SimConfocalSpec
 """Any bench :func:`nlos_lab.app.bench.open_bench` opens."""

@@ -55,6 +55,7 @@ class DeviceRole(StrEnum):
 
     GALVO = "galvo"
     CAMERA = "camera"
+    DETECTOR = "detector"                  # the time-resolved detector (TCSPC unit) of a confocal bench
 
 
 class RejectReason(StrEnum):
@@ -65,6 +66,8 @@ class RejectReason(StrEnum):
     JITTER = "jitter"                      # the spot's time offset is beyond the jitter tolerance
     POWER = "power"                        # the spot's intensity is beyond the power tolerance
     MISSED_TRIGGER = "missed_trigger"      # the camera missed a laser trigger during the exposure
+    DIRECT_NOT_FOUND = "direct_not_found"  # a confocal histogram shows no direct reflection off the wall
+    COUNT_RATE = "count_rate"              # the detector counted too fast (pile-up) or dropped photons
 
 
 class PauseCause(StrEnum):

@@ -133,7 +133,7 @@ class ScanOutcome:
     error: Exception | None = None      # what failed a FAILED scan (the device's own error for a fault)
 
 
-PROVENANCE_KEYS = ("simulation_scene", "simulation_seed", "simulation_rig")
+PROVENANCE_KEYS = ("simulation_scene", "simulation_seed", "simulation_rig", "simulation_tcspc")
 SIMULATE_PROTOCOL_MARK = "# simulated scan"
 """How the protocol text that ``nlos-lab simulate`` stores begins (it renders whole scans, never resumed)."""
 
@@ -250,6 +250,8 @@ def _describe_provenance(key: str, value) -> str:
         return f"scene {value!r}"
     if key == "simulation_seed":
         return f"seed {value}"
+    if key == "simulation_tcspc":
+        return f"the detector {value}"
     return f"rig {json.dumps(value, sort_keys=True)}"
 
 
@@ -330,30 +332,23 @@ def dry_run(protocol: Protocol, bench: Bench) -> DryRunReport:
     return DryRunReport(len(protocol.spots_m), codes, problems)
 
 
-class ScanRunner:
-    """Runs ``protocol`` on ``bench`` into ``out_path`` (or completes it with ``resume=True``)."""
+class RunControl:
+    """What every scan runner shares: pause, resume and abort from any thread, the events (to ``on_event``
+    and the scan file's record), the run over the positions not yet acquired, and its outcome.
 
-    def __init__(self, protocol: Protocol | None, bench: Bench, out_path, *, resume: bool = False,
-                 on_event: Callable[[ScanEvent], None] | None = None, stop_when_paused: bool = True,
-                 settle_s: float = 0.0, file_attrs: dict | None = None):
-        self.bench = bench
+    A runner says how to prepare (open its devices, create or re-open its :class:`ScanWriter` as
+    ``self._writer``), measure the reference, acquire one position and shut down; ``self.protocol`` names
+    ``n_positions`` and ``name``, ``self.bench.galvo`` is the galvo a reconnect re-arms.
+    """
+
+    def __init__(self, out_path, *, resume: bool, on_event: Callable[[ScanEvent], None] | None,
+                 stop_when_paused: bool, file_attrs: dict | None):
         self.file_attrs = dict(file_attrs or {})
         self.out_path = Path(out_path)
         self.resume_mode = resume
         self.on_event = on_event
         self.stop_when_paused = stop_when_paused
-        self.settle_s = float(settle_s)
         self.resume_info: ResumeInfo | None = None
-        if resume:
-            info = read_resume_info(self.out_path)
-            if protocol is not None:
-                check_same_protocol(protocol, info)
-            check_same_bench(info, bench)
-            self.resume_info = info
-            protocol = info.protocol
-        if protocol is None:
-            raise SequencerError("a protocol is needed to start a scan")
-        self.protocol = protocol
         self.events: list[ScanEvent] = []
         self._state = ScanState.IDLE
         self._cond = threading.Condition()
@@ -361,13 +356,8 @@ class ScanRunner:
         self._abort_requested = False
         self._pause_reason = ""
         self._pause_why: tuple[PauseCause, DeviceRole | None, RejectReason | None] = (PauseCause.OPERATOR, None, None)
-        self._reference: SpotMeasurement | None = None
         self._writer: ScanWriter | None = None
         self._written = 0
-        self.setup: Setup | None = None
-        self.time_axis_s: np.ndarray | None = None
-        self.frame_correction: FrameCorrection | None = None
-        """The scan file's correction of its frames (set when the file is created or re-opened)."""
 
     @property
     def file_broken(self) -> bool:
@@ -415,14 +405,6 @@ class ScanRunner:
         if self.on_event is not None:
             self.on_event(ev)
 
-    def corrected_frame(self, image: np.ndarray, power: float) -> np.ndarray:
-        """A recorded frame corrected exactly as the scan file's reader corrects it
-        (:meth:`nlos_lab.scan.Scan.corrected_image`: background, flat field, power, time axis), with the
-        calibration of the file being written (on a resume, the one it was started with)."""
-        if self.frame_correction is None:
-            raise SequencerError("frames are corrected once the scan has started (its file holds the calibration)")
-        return self.frame_correction.apply(image, power)
-
     # the run --------------------------------------------------------------------------------------------
     def run(self) -> ScanOutcome:
         """Run (or resume) the scan in this thread; returns when done, paused (if ``stop_when_paused``),
@@ -438,9 +420,7 @@ class ScanRunner:
             for count, i in enumerate(todo):
                 if not self._gate(i):
                     return self._finish()
-                every = self.protocol.calibration.reference_every
-                if every and count and count % every == 0:
-                    self._measure_reference(i, why=f"scheduled re-calibration (every {every} positions)")
+                self._before_position(count, i)
                 if not self._acquire_position(i):
                     return self._finish()
             self._state = ScanState.DONE
@@ -467,6 +447,93 @@ class ScanRunner:
             acquired = (self.resume_info.acquired if self.resume_info is not None else 0) + self._written
         return ScanOutcome(self.out_path, self._state, acquired, self.protocol.n_positions, self.events,
                            reason or self._pause_reason if self._state == ScanState.PAUSED else reason, error)
+
+    def _gate(self, position: int) -> bool:
+        """Between positions: honour pause and abort. False: stop the run here."""
+        with self._cond:
+            if self._abort_requested:
+                self._state = ScanState.ABORTED
+                self._emit(EventKind.ABORTED, position, "aborted by the operator before this position", record=True)
+                return False
+            if self._pause_requested:
+                self._state = ScanState.PAUSED
+                cause, device, check = self._pause_why
+                self._emit(EventKind.PAUSED, position, self._pause_reason, record=True, cause=cause, device=device,
+                           reason=check)
+                if self.stop_when_paused:
+                    return False
+                while self._pause_requested and not self._abort_requested:
+                    self._cond.wait(0.1)
+                if self._abort_requested:
+                    self._state = ScanState.ABORTED
+                    self._emit(EventKind.ABORTED, position, "aborted while paused", record=True)
+                    return False
+                self._state = ScanState.RUNNING
+                self._emit(EventKind.RESUMED, position, "resumed", record=True)
+        return True
+
+    def _recover(self, position: int, fault: _DeviceFault) -> None:
+        """Reconnect the device that failed, re-arm the galvo, and go on (the frame is retaken)."""
+        dev, role, err = fault.device, fault.role, fault.error
+        self._emit(EventKind.FAULT, position, f"{dev.kind}: {type(err).__name__}: {err}", record=True, device=role)
+        try:
+            dev.reconnect()
+        except DeviceError as again:
+            self._emit(EventKind.FAULT, position, f"reconnect of the {dev.kind} failed: {again}", record=True,
+                       device=role)
+            return
+        if not self.bench.galvo.is_armed:
+            try:
+                self.bench.galvo.arm()
+            except DeviceError as err_arm:
+                raise _DeviceFault(self.bench.galvo, DeviceRole.GALVO, err_arm) from err_arm
+        self._emit(EventKind.RECONNECTED, position, f"{dev.kind} reconnected; retaking", record=True, device=role)
+
+    def _before_position(self, count: int, position: int) -> None:
+        """Called before the ``count``-th position of this run (``position``): a scheduled re-calibration."""
+
+
+class ScanRunner(RunControl):
+    """Runs ``protocol`` on ``bench`` into ``out_path`` (or completes it with ``resume=True``)."""
+
+    def __init__(self, protocol: Protocol | None, bench: Bench, out_path, *, resume: bool = False,
+                 on_event: Callable[[ScanEvent], None] | None = None, stop_when_paused: bool = True,
+                 settle_s: float = 0.0, file_attrs: dict | None = None):
+        super().__init__(out_path, resume=resume, on_event=on_event, stop_when_paused=stop_when_paused,
+                         file_attrs=file_attrs)
+        self.bench = bench
+        self.settle_s = float(settle_s)
+        if resume:
+            info = read_resume_info(self.out_path)
+            if protocol is not None:
+                check_same_protocol(protocol, info)
+            check_same_bench(info, bench)
+            self.resume_info = info
+            protocol = info.protocol
+        if protocol is None:
+            raise SequencerError("a protocol is needed to start a scan")
+        if protocol.is_confocal:
+            raise SequencerError(f"protocol {protocol.name!r} is a confocal raster; it runs on a bench with a "
+                                 "time-resolved detector (ConfocalRunner), not on a streak camera")
+        self.protocol = protocol
+        self._reference: SpotMeasurement | None = None
+        self.setup: Setup | None = None
+        self.time_axis_s: np.ndarray | None = None
+        self.frame_correction: FrameCorrection | None = None
+        """The scan file's correction of its frames (set when the file is created or re-opened)."""
+
+    def corrected_frame(self, image: np.ndarray, power: float) -> np.ndarray:
+        """A recorded frame corrected exactly as the scan file's reader corrects it
+        (:meth:`nlos_lab.scan.Scan.corrected_image`: background, flat field, power, time axis), with the
+        calibration of the file being written (on a resume, the one it was started with)."""
+        if self.frame_correction is None:
+            raise SequencerError("frames are corrected once the scan has started (its file holds the calibration)")
+        return self.frame_correction.apply(image, power)
+
+    def _before_position(self, count: int, position: int) -> None:
+        every = self.protocol.calibration.reference_every
+        if every and count and count % every == 0:
+            self._measure_reference(position, why=f"scheduled re-calibration (every {every} positions)")
 
     def _prepare(self) -> None:
         bench, p = self.bench, self.protocol
@@ -504,30 +571,6 @@ class ScanRunner:
             pass
         if self._writer is not None:
             self._writer.close()
-
-    def _gate(self, position: int) -> bool:
-        """Between positions: honour pause and abort. False: stop the run here."""
-        with self._cond:
-            if self._abort_requested:
-                self._state = ScanState.ABORTED
-                self._emit(EventKind.ABORTED, position, "aborted by the operator before this position", record=True)
-                return False
-            if self._pause_requested:
-                self._state = ScanState.PAUSED
-                cause, device, check = self._pause_why
-                self._emit(EventKind.PAUSED, position, self._pause_reason, record=True, cause=cause, device=device,
-                           reason=check)
-                if self.stop_when_paused:
-                    return False
-                while self._pause_requested and not self._abort_requested:
-                    self._cond.wait(0.1)
-                if self._abort_requested:
-                    self._state = ScanState.ABORTED
-                    self._emit(EventKind.ABORTED, position, "aborted while paused", record=True)
-                    return False
-                self._state = ScanState.RUNNING
-                self._emit(EventKind.RESUMED, position, "resumed", record=True)
-        return True
 
     # acquisition ----------------------------------------------------------------------------------------
     def _frame(self, position: int) -> np.ndarray:
@@ -616,23 +659,6 @@ class ScanRunner:
                     raise _PauseNeeded(str(rej), rej.check) from None
                 self._emit(EventKind.RETAKE, position, f"retake: {rej}", record=True, reason=rej.check)
         raise AssertionError("unreachable")
-
-    def _recover(self, position: int, fault: _DeviceFault) -> None:
-        """Reconnect the device that failed, re-arm the galvo, and go on (the frame is retaken)."""
-        dev, role, err = fault.device, fault.role, fault.error
-        self._emit(EventKind.FAULT, position, f"{dev.kind}: {type(err).__name__}: {err}", record=True, device=role)
-        try:
-            dev.reconnect()
-        except DeviceError as again:
-            self._emit(EventKind.FAULT, position, f"reconnect of the {dev.kind} failed: {again}", record=True,
-                       device=role)
-            return
-        if not self.bench.galvo.is_armed:
-            try:
-                self.bench.galvo.arm()
-            except DeviceError as err_arm:
-                raise _DeviceFault(self.bench.galvo, DeviceRole.GALVO, err_arm) from err_arm
-        self._emit(EventKind.RECONNECTED, position, f"{dev.kind} reconnected; retaking", record=True, device=role)
 
     def _acquire_position(self, i: int) -> bool:
         """Acquire position i until it passes the calibration checks. False: the run stops (paused)."""
@@ -730,11 +756,18 @@ def check_same_protocol(given: Protocol, info: ResumeInfo) -> None:
     """A protocol given with a resume must be the stored one (same spots, camera, calibration and simulated
     scene; its name and output path may differ); otherwise refuse, saying what differs."""
     stored = info.protocol
-    differs = [what for what, same in (
-        ("laser spots", given.spots_m.shape == stored.spots_m.shape and np.array_equal(given.spots_m, stored.spots_m)),
-        ("camera settings", given.camera == stored.camera),
-        ("calibration checks", given.calibration == stored.calibration),
-        ("simulated scene", given.scene == stored.scene)) if not same]
+    same_spots = given.spots_m.shape == stored.spots_m.shape and np.array_equal(given.spots_m, stored.spots_m)
+    if given.is_confocal != stored.is_confocal:
+        checks = (("kind of scan (confocal or streak)", False),)
+    elif given.is_confocal:
+        checks = (("scan points", same_spots), ("TCSPC settings", given.tcspc == stored.tcspc),
+                  ("reference checks", given.reference == stored.reference),
+                  ("simulated scene", given.scene == stored.scene))
+    else:
+        checks = (("laser spots", same_spots), ("camera settings", given.camera == stored.camera),
+                  ("calibration checks", given.calibration == stored.calibration),
+                  ("simulated scene", given.scene == stored.scene))
+    differs = [what for what, same in checks if not same]
     if differs:
         raise SequencerError(f"the protocol given ({given.name}) conflicts with the one stored in {info.path} "
                              f"({stored.name}): other {', '.join(differs)}; resume with the stored one (leave out "

@@ -13,7 +13,10 @@ Every face of the project opens its bench here: ``nlos-lab scan`` and ``nlos-lab
 * :class:`RealBenchSpec`: real devices by address (the camera reached over the simulated-USB bridge when
   ``camera_sim`` or ``$NLOS_SC1_SIM`` names one) and the bench's measured geometry from exactly one source: a
   bench description file (TOML, see :mod:`nlos_lab.io.benchfile`), an earlier scan file of this bench, or the
-  values themselves.
+  values themselves; with ``tcspc`` instead of ``camera`` a confocal bench (the geometry's laser origin is the
+  scanner, its time origin the path time at the detector's sync);
+* :class:`SimConfocalSpec`: the simulated GD-2 as a confocal scanner and the time-resolved detector by address
+  (``nlos_lab.drivers.tcspc.tcspc_from_address``: ``ptu:PATH`` replays a recording through snAPI's file device).
 
 The devices are returned closed; the scan runner (or the GUI) opens them. This module imports the drivers
 and the simulators, which only the composition root may do.
@@ -26,12 +29,17 @@ import json
 import os
 from dataclasses import dataclass
 
-from nlos_lab.acquisition.bench_spec import BenchSpec, RealBenchSpec, ResumedRigSpec, SimRigSpec
+import numpy as np
+
+from nlos_lab.acquisition.bench_spec import BenchSpec, RealBenchSpec, ResumedRigSpec, SimConfocalSpec, SimRigSpec
+from nlos_lab.acquisition.confocal import ConfocalBench
 from nlos_lab.acquisition.sequencer import Bench, read_resume_info
 from nlos_lab.drivers.cameras import camera_from_address
 from nlos_lab.drivers.gd2 import GD2Galvo
 from nlos_lab.drivers.sc1 import SC1Camera
+from nlos_lab.drivers.tcspc import tcspc_from_address
 from nlos_lab.errors import InvalidParameterError, ProtocolFileError, ScanFileError, SequencerError
+from nlos_lab.galvo_optics import default_optics
 from nlos_lab.geometry import DEFAULT_SCENE
 from nlos_lab.io.benchfile import BenchDescription, load_bench_description
 from nlos_lab.noise import NoiseModel
@@ -40,9 +48,10 @@ from nlos_lab.scenes import Scene
 from nlos_lab.sim_devices.gd2 import SimGD2
 from nlos_lab.sim_devices.rig import Rig
 from nlos_lab.sim_devices.run_rig import start_rig
+from nlos_lab.sim_devices.serve import start_galvo_servers
 from nlos_lab.sim_devices.usb_bridge import backend_from_env
 
-__all__ = ["BenchSpec", "RealBenchSpec", "ResumedRigSpec", "SimBench", "SimRigSpec", "open_bench"]
+__all__ = ["BenchSpec", "RealBenchSpec", "ResumedRigSpec", "SimBench", "SimConfocalSpec", "SimRigSpec", "open_bench"]
 
 
 @dataclass
@@ -55,16 +64,20 @@ class SimBench(Bench):
     galvo_tcp_port: int = 0
 
 
-def open_bench(spec: BenchSpec) -> Bench:
-    """The bench ``spec`` describes (devices not yet opened); see the module docstring for the three kinds."""
+def open_bench(spec: BenchSpec) -> Bench | ConfocalBench:
+    """The bench ``spec`` describes (devices not yet opened); see the module docstring for the kinds."""
     if isinstance(spec, SimRigSpec):
         return open_sim_bench(spec)
     if isinstance(spec, ResumedRigSpec):
         return open_sim_bench(resumed_rig(spec))
+    if isinstance(spec, SimConfocalSpec):
+        return open_sim_confocal_bench(spec)
     if not isinstance(spec, RealBenchSpec):
-        raise InvalidParameterError(f"open_bench takes a SimRigSpec, ResumedRigSpec or RealBenchSpec, got "
-                                    f"{type(spec).__name__}")
+        raise InvalidParameterError(f"open_bench takes a SimRigSpec, ResumedRigSpec or RealBenchSpec (or, for a "
+                                    f"confocal scan, a SimConfocalSpec), got {type(spec).__name__}")
     where = real_geometry(spec)
+    if spec.tcspc:
+        return real_confocal_bench(spec, where)
     own_backend = spec.camera_backend is None
     backend = camera_bridge(spec.camera_sim) if own_backend else spec.camera_backend
     try:
@@ -79,6 +92,40 @@ def open_bench(spec: BenchSpec) -> Bench:
     if own_backend and backend is not None:
         bench.close_hooks.append(backend.close)      # the bridge's sockets
     return bench
+
+
+def real_confocal_bench(spec: RealBenchSpec, where: BenchDescription) -> ConfocalBench:
+    """A real confocal bench: the GD-2 as the scanner at the geometry's laser origin (the nominal optics aimed
+    at the wall's origin) and the time-resolved detector at ``spec.tcspc``."""
+    geo = where.geometry
+    scanner = geo.laser_origin
+    galvo = GD2Galvo(spec.galvo, optics=default_optics(position_m=scanner))
+    return ConfocalBench(galvo, tcspc_from_address(spec.tcspc), scanner, float(where.time_origin_s), geo.fwhm_s,
+                         np.asarray(geo.wall_normal, dtype=np.float64))
+
+
+def open_sim_confocal_bench(spec: SimConfocalSpec) -> ConfocalBench:
+    """The simulated GD-2 (served on a pty and TCP, driven by the real driver) as a confocal scanner at
+    ``spec.scanner_m`` aimed at the wall's origin, and the detector at ``spec.tcspc`` (devices not yet opened).
+    A ``ptu:`` recording is recorded by its absolute path, so a resume replays the same file."""
+    optics = default_optics(position_m=spec.scanner_m)
+    sim = SimGD2(optics=optics)
+    pty, tcp_port, stop = start_galvo_servers(sim)
+    port = pty if spec.transport == "pty" else f"socket://127.0.0.1:{tcp_port}"
+    address = spec.tcspc
+    if address.lower().startswith("ptu:"):
+        address = "ptu:" + os.path.abspath(address[4:].strip())
+    try:
+        galvo, detector = GD2Galvo(port, optics=optics), tcspc_from_address(address)
+    except BaseException:
+        stop()
+        raise
+    provenance = {"simulation_scene": spec.scene, "simulation_tcspc": address,
+                  "simulation_rig": json.dumps({"scanner_m": [float(v) for v in spec.scanner_m],
+                                                "time_origin_s": float(spec.time_origin_s),
+                                                "fwhm_s": float(spec.fwhm_s)}, sort_keys=True)}
+    return ConfocalBench(galvo, detector, np.asarray(spec.scanner_m, dtype=np.float64), float(spec.time_origin_s),
+                         float(spec.fwhm_s), close_hooks=[stop], provenance=provenance)
 
 
 def camera_bridge(camera_sim: str | None = None):

@@ -1,5 +1,9 @@
 """``nlos-lab scan``: run a protocol on the simulated rig (or resume a partial scan file).
 
+A confocal protocol (``[scan] pattern = "confocal"``) runs on a time-resolved detector given by ``--tcspc``
+(``picoquant:SERIAL`` or ``ptu:PATH``, a recording replayed through snAPI's file device), with ``--sim`` the
+simulated GD-2 as the scanner, else the real GD-2 at ``--galvo`` and the bench's geometry from ``--bench``.
+
 A scan appends its log (device exchanges from DEBUG on, the sequencer's positions) to ``SCAN.log`` beside
 ``SCAN.h5`` (:func:`nlos_lab.app.logs.scan_log`)."""
 
@@ -41,6 +45,11 @@ def register(sub) -> None:
     p.add_argument("--camera", metavar="VID:PID[:SERIAL] | remoteex://HOST[:PORT]",
                    help="real bench: the SC-1's USB address (1209:5c01), or a Hamamatsu streak system's HPD-TA "
                         "RemoteEx server (remoteex://camera-pc, command port 1001 by default, data port the next)")
+    p.add_argument("--tcspc", metavar="picoquant:SERIAL | ptu:PATH",
+                   help="confocal protocols: the time-resolved detector, a PicoQuant TCSPC unit through snAPI "
+                        "(picoquant:SERIAL, or picoquant: for the only one) or a PTU recording replayed through "
+                        "snAPI's file device (ptu:PATH); with --sim the simulated GD-2 scans for it (on --resume "
+                        "--sim: the recording the file was started with, unless given)")
     p.add_argument("--camera-sim", metavar="HOST:PORT", default=None,
                    help="real bench: reach the camera of `nlos-lab sim-devices` over its bridge (default: "
                         "$NLOS_SC1_SIM; unset: real USB)")
@@ -64,8 +73,11 @@ def run(args) -> int:
     if info is not None and info.simulated and not args.sim:
         raise NlosLabError(f"{info.path} was started on the {info.describe()}; finish it with: "
                            f"nlos-lab scan --resume {shlex.quote(str(info.path))} --sim")
+    confocal = info.protocol.is_confocal if info is not None else _protocol_kind_is_confocal(args)
+    _check_detector_args(args, confocal, info)
     if not args.sim:
-        missing = [f"--{n}" for n in ("galvo", "camera", "bench") if not getattr(args, n)]
+        needed = ("galvo", "tcspc", "bench") if confocal else ("galvo", "camera", "bench")
+        missing = [f"--{n}" for n in needed if not getattr(args, n)]
         if missing:
             raise NlosLabError(f"a scan needs --sim (the simulated rig) or a real bench: {', '.join(missing)} "
                                "missing")
@@ -76,7 +88,8 @@ def run(args) -> int:
             raise NlosLabError(f"--out does not go with --resume: the scan is finished in place, in {args.resume}")
         out = info.path
         if args.protocol:
-            check_same_protocol(load_protocol(args.protocol, camera_limits=_camera_limits(args)), info)
+            check_same_protocol(load_protocol(args.protocol, camera_limits=_camera_limits(args),
+                                              tcspc_limits=_tcspc_limits(args)), info)
         if args.sim and not info.simulated:
             raise NlosLabError(f"{out} was recorded on a real bench; finishing it on the simulated rig (--sim) would "
                                "mix simulated and measured positions in one file")
@@ -91,7 +104,7 @@ def run(args) -> int:
         print(f"resuming {out}: {info.acquired}/{info.positions} positions acquired; {info.describe()}",
               file=sys.stderr)
     else:
-        protocol = load_protocol(args.protocol, camera_limits=_camera_limits(args))
+        protocol = load_protocol(args.protocol, camera_limits=_camera_limits(args), tcspc_limits=_tcspc_limits(args))
         out = args.out or Path(protocol.output)
         if out.exists():
             raise NlosLabError(f"{out} already exists; refusing to overwrite a scan (use --resume {out} to finish it)")
@@ -99,6 +112,33 @@ def run(args) -> int:
             raise NlosLabError(f"the folder of --out ({out.parent}) does not exist")
         seed = DEFAULT_SEED if args.seed is None else args.seed
     return _scan(args, protocol, out, seed, info)
+
+
+def _protocol_kind_is_confocal(args) -> bool:
+    from nlos_lab.acquisition.protocols import is_confocal_protocol
+
+    return is_confocal_protocol(args.protocol)
+
+
+def _check_detector_args(args, confocal: bool, info) -> None:
+    if confocal and args.camera:
+        raise NlosLabError("a confocal protocol runs on a time-resolved detector (--tcspc), not on a camera "
+                           "(--camera)")
+    if not confocal and args.tcspc:
+        raise NlosLabError("--tcspc is for confocal protocols ([scan] pattern = 'confocal'); a streak protocol runs "
+                           "on a camera (--camera, or --sim)")
+    if confocal and not args.tcspc and not (args.sim and info is not None):
+        raise NlosLabError("a confocal protocol needs the time-resolved detector: --tcspc picoquant:SERIAL or "
+                           "--tcspc ptu:PATH (a recording replayed through snAPI's file device)")
+
+
+def _tcspc_limits(args):
+    """The limits table of the time-resolved detector of ``--tcspc``, known before it opens (None: not given)."""
+    if not args.tcspc:
+        return None
+    from nlos_lab.drivers.tcspc import tcspc_limits_for_address
+
+    return tcspc_limits_for_address(args.tcspc)
 
 
 def _camera_limits(args):
@@ -113,6 +153,7 @@ def _camera_limits(args):
 
 def _scan(args, protocol, out: Path, seed: int, info) -> int:
     import nlos_lab
+    from nlos_lab.acquisition.confocal import ConfocalRunner
     from nlos_lab.acquisition.events import EventKind, ScanState
     from nlos_lab.acquisition.sequencer import ScanRunner
     from nlos_lab.app import logs
@@ -134,15 +175,20 @@ def _scan(args, protocol, out: Path, seed: int, info) -> int:
 
     hint = _resume_hint(args, out)
     stopper = RunnerStopper()
-    where = "the simulated rig" if args.sim else f"galvo {args.galvo}, camera {args.camera}"
+    detector = f"detector {args.tcspc}" if args.tcspc else "the recorded detector"
+    if protocol.is_confocal:
+        where = f"the simulated GD-2, {detector}" if args.sim else f"galvo {args.galvo}, {detector}"
+    else:
+        where = "the simulated rig" if args.sim else f"galvo {args.galvo}, camera {args.camera}"
     headline = (f"{'resuming' if info is not None else 'starting'} scan {out} of protocol {protocol.name!r} "
                 f"on {where}, nlos-lab {nlos_lab.__version__}")
     try:
         with stop_on_signals(stopper.stop) as signals, \
                 logs.scan_log(out, headline), \
                 _open(args, protocol, seed, info) as bench:
-            runner = ScanRunner(None if info is not None else protocol, bench, out, resume=info is not None,
-                                on_event=on_event)
+            runner_type = ConfocalRunner if protocol.is_confocal else ScanRunner
+            runner = runner_type(None if info is not None else protocol, bench, out, resume=info is not None,
+                                 on_event=on_event)
             stopper.attach(runner, signals)
             outcome = runner.run()
     except KeyboardInterrupt:
@@ -185,9 +231,9 @@ def _resume_hint(args, out: Path) -> str:
     """The command that finishes ``out`` on the same bench."""
     cmd = f"nlos-lab scan --resume {shlex.quote(str(out))}"
     if args.sim:
-        return cmd + " --sim"
-    real = (f" --galvo {shlex.quote(args.galvo)} --camera {shlex.quote(args.camera)} "
-            f"--bench {shlex.quote(str(args.bench))}")
+        return cmd + " --sim" + (f" --tcspc {shlex.quote(args.tcspc)}" if args.tcspc else "")
+    device = f"--tcspc {shlex.quote(args.tcspc)}" if args.tcspc else f"--camera {shlex.quote(args.camera)}"
+    real = f" --galvo {shlex.quote(args.galvo)} {device} --bench {shlex.quote(str(args.bench))}"
     if args.camera_sim:
         real += f" --camera-sim {shlex.quote(args.camera_sim)}"
     return cmd + real
@@ -252,8 +298,19 @@ def stop_on_signals(stop):
 
 
 def _open(args, protocol, seed, info):
-    from nlos_lab.app.bench import RealBenchSpec, ResumedRigSpec, SimRigSpec, open_bench
+    from nlos_lab.app.bench import RealBenchSpec, ResumedRigSpec, SimConfocalSpec, SimRigSpec, open_bench
 
+    if protocol.is_confocal:
+        if not args.sim:
+            return open_bench(RealBenchSpec(galvo=args.galvo, tcspc=args.tcspc, bench_file=args.bench))
+        recorded = info.provenance if info is not None else {}
+        tcspc = args.tcspc or recorded.get("simulation_tcspc", "")
+        if not tcspc:
+            raise NlosLabError(f"{info.path} does not record the detector it was started with; give --tcspc")
+        rig = recorded.get("simulation_rig", {})
+        extra = {k: (tuple(rig[k]) if k == "scanner_m" else rig[k]) for k in ("scanner_m", "time_origin_s", "fwhm_s")
+                 if k in rig}
+        return open_bench(SimConfocalSpec(tcspc, scene=protocol.scene or "", **extra))
     if args.sim and info is not None:   # exactly the rig the file was started on: scene, seed, pixels, bins, noise
         return open_bench(ResumedRigSpec(info.path, realistic_timing=args.realistic_timing))
     if args.sim:
