@@ -37,7 +37,44 @@ def register_sim_devices(sub) -> None:
                                                      "Hamamatsu streak system behind a RemoteEx server; it prints "
                                                      "where the other commands reach each device.")
     run_rig.add_arguments(sim)
-    sim.set_defaults(func=run_rig.run)
+    sim.add_argument("--write-confocal-ptu", metavar="PTU", default=None,
+                     help="write the simulated rig's confocal recording for a confocal protocol (the hidden scene's "
+                          "photons per scan point, with the wall's direct reflection and dark counts) to this PTU "
+                          "file and exit, for `nlos-lab scan --protocol P --sim --tcspc ptu:PTU`")
+    sim.add_argument("--confocal-protocol", metavar="FILE_OR_NAME", default="confocal-32",
+                     help="the confocal protocol the recording is for: its grid, side, dwell and scene (default "
+                          "confocal-32)")
+    sim.set_defaults(func=_run_sim_devices)
+
+
+def _run_sim_devices(args) -> int:
+    if args.write_confocal_ptu is None:
+        from nlos_lab.sim_devices import run_rig
+
+        return run_rig.run(args)
+    return _write_confocal_recording(args)
+
+
+def _write_confocal_recording(args) -> int:
+    """The recording a simulated confocal scan replays: the protocol's grid, side and dwell on its scene (or
+    ``--scene`` where the protocol names none), drawn with ``--seed``."""
+    from nlos_lab.acquisition.protocols import ConfocalProtocol, load_protocol
+    from nlos_lab.sim_devices.confocal_photons import write_confocal_photons
+
+    protocol = load_protocol(args.confocal_protocol)
+    if not isinstance(protocol, ConfocalProtocol):
+        raise NlosLabError(f"--confocal-protocol {args.confocal_protocol!r} is not a confocal protocol ([scan] "
+                           "pattern = 'confocal'); shipped ones: confocal-32, confocal-64")
+    if any(float(c) != 0.0 for c in protocol.centre_m):
+        raise NlosLabError(f"{protocol.name} centres its grid at {tuple(protocol.centre_m)} m; the simulated rig's "
+                           "recordings are centred on the wall's origin (0, 0)")
+    scene = protocol.scene or args.scene
+    recording = write_confocal_photons(args.write_confocal_ptu, scene=scene, n_points=protocol.points,
+                                       side_m=protocol.side_m, dwell_s=protocol.tcspc.dwell_s, seed=args.seed)
+    print(f"confocal recording: {recording.path} ({protocol.points} x {protocol.points} points of "
+          f"{protocol.tcspc.dwell_s * 1e3:g} ms, scene {scene}, seed {args.seed})")
+    print(f"scan it: nlos-lab scan --protocol {args.confocal_protocol} --sim --tcspc ptu:{recording.path}")
+    return 0
 
 
 def _run_probe(args) -> int:
