@@ -139,9 +139,9 @@ def test_an_invalid_protocol_file_is_shown_in_the_window_without_a_traceback(qtb
 
 
 def test_a_shipped_confocal_protocol_is_refused_by_the_window_with_the_command_that_runs_it(qtbot, window):
-    """The window drives streak cameras only: picking a confocal raster (a SPAD and a TCSPC unit) from the
-    shipped list says so in the banner and names the command line that runs it, instead of failing on the
-    streak settings it does not have."""
+    """Without a time-resolved detector connected (a streak bench, or none), picking a confocal raster (a SPAD
+    and a TCSPC unit) from the shipped list says so in the banner and names the command line that runs it,
+    instead of failing on the streak settings it does not have."""
     assert not window.load_protocol("confocal-32")
     assert window.banner.isVisible() and window.banner.level == "error"
     text = window.banner.plain_text()

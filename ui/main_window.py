@@ -1,6 +1,7 @@
 """The bench window: docked panels around the live streak image.
 
-Left: devices, protocol, run control. Centre: the message banner and the live streak image. Right: the
+Left: devices, protocol, run control. Centre: the message banner and the live streak image (on a confocal
+bench with a time-resolved detector: the live histogram and the detector's rates). Right: the
 reconstruction (world frame, seen from the wall) and, in a second tab, its surface points in 3D. Bottom:
 the calibration history, the event log and the final reconstruction. File menu: open a finished scan or
 reconstruction file into the same views, resume a partial scan, export a view as an image or the
@@ -21,6 +22,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from nlos_lab.ui.errors import ErrorReport
+from nlos_lab.ui.histogram_view import HistogramView
 from nlos_lab.ui.panels import Banner, DevicesPanel, EventLog, ProtocolPanel, RunPanel
 from nlos_lab.ui.postscan import ReconstructPanel
 from nlos_lab.ui.session import BenchOpeners, BenchSession
@@ -52,6 +54,7 @@ class MainWindow(QtWidgets.QMainWindow):
         # views and panels
         self.banner = Banner()
         self.streak = StreakView()
+        self.histogram = HistogramView()
         self.calibration = CalibrationView()
         self.recon = ReconView()
         self.surface3d = SurfaceView3D()
@@ -65,7 +68,10 @@ class MainWindow(QtWidgets.QMainWindow):
         lay = QtWidgets.QVBoxLayout(central)
         lay.setContentsMargins(4, 4, 4, 4)
         lay.addWidget(self.banner)
-        lay.addWidget(self.streak, 1)
+        self.centre = QtWidgets.QStackedWidget()      # the streak image, or a confocal scan's histogram
+        self.centre.addWidget(self.streak)
+        self.centre.addWidget(self.histogram)
+        lay.addWidget(self.centre, 1)
         self.setCentralWidget(central)
         self.docks = add_docks(self, (
             ("devices", "Devices", self.devices, DOCK.LeftDockWidgetArea),
@@ -148,6 +154,15 @@ class MainWindow(QtWidgets.QMainWindow):
     def connect_real(self, galvo: str, camera: str, geometry: str = "") -> None:
         self.connection.connect_real(galvo, camera, geometry)
 
+    def connect_confocal(self, detector: str, galvo: str = "", geometry: str = "") -> None:
+        """A confocal bench: the detector at ``detector`` and the simulated GD-2 (``galvo`` empty), or the real
+        GD-2 at ``galvo`` with the bench geometry from ``geometry``."""
+        self.connection.connect_confocal(detector, not galvo.strip(), galvo, geometry)
+
+    def show_centre(self, confocal: bool) -> None:
+        """The centre shows the live histogram (a confocal bench) or the live streak image."""
+        self.centre.setCurrentWidget(self.histogram if confocal else self.streak)
+
     def load_protocol(self, path_or_name: str) -> bool:
         return self.protocols.load_protocol(path_or_name)
 
@@ -220,7 +235,7 @@ class MainWindow(QtWidgets.QMainWindow):
         taking turns, so one event-loop pass never pays for all of them at once (offscreen, each redraw of
         those costs 20–40 ms of software rendering).
         """
-        heavy = (self.streak, self.calibration, self.recon, self.surface3d)
+        heavy = (self.streak, self.histogram, self.calibration, self.recon, self.surface3d)
         start = getattr(self, "_next_view", 0)
         for k in range(len(heavy)):
             if heavy[(start + k) % len(heavy)].render():

@@ -39,6 +39,7 @@ class StatusLight(QtWidgets.QLabel):
 class DevicesPanel(QtWidgets.QWidget):
     connect_sim = QtCore.Signal(str, int, bool)     # scene, seed, realistic timing
     connect_real = QtCore.Signal(str, str, str)     # galvo port, camera VID:PID[:SERIAL], geometry file
+    connect_confocal = QtCore.Signal(str, bool, str, str)  # detector address, simulated GD-2, galvo port, geometry
     disconnect_requested = QtCore.Signal()
     refresh_requested = QtCore.Signal()
 
@@ -62,6 +63,18 @@ class DevicesPanel(QtWidgets.QWidget):
         self.geometry_file.setToolTip("bench geometry (origins, wall pixels, calibration spot, time origin) from a "
                                       "bench description (nlos-lab sim-devices --write-bench writes one) or an "
                                       "earlier scan file of this bench; required for real devices")
+        self.detector_addr = QtWidgets.QLineEdit()
+        self.detector_addr.setPlaceholderText("ptu:RECORDING.ptu (simulated) or picoquant:SERIAL")
+        self.detector_addr.setToolTip("a time-resolved detector for confocal scans instead of the camera: with the "
+                                      "simulated rig, a PTU recording replayed behind the simulated GD-2 "
+                                      "(ptu:PATH); with real devices, a PicoQuant unit (picoquant:SERIAL) or a "
+                                      "recording (ptu:PATH). Empty: the streak camera.")
+        self.detector_browse = QtWidgets.QPushButton("…")
+        self.detector_browse.setToolTip("pick a PTU recording to replay")
+        self.detector_browse.clicked.connect(self._browse_recording)
+        detector_row = QtWidgets.QHBoxLayout()
+        detector_row.addWidget(self.detector_addr, 1)
+        detector_row.addWidget(self.detector_browse)
         form = QtWidgets.QFormLayout()
         form.addRow(self.sim_radio)
         form.addRow("scene", self.scene)
@@ -71,6 +84,7 @@ class DevicesPanel(QtWidgets.QWidget):
         form.addRow("galvo port", self.galvo_port)
         form.addRow("camera", self.camera_addr)
         form.addRow("geometry", self.geometry_file)
+        form.addRow("detector", detector_row)
         self.connect_btn = QtWidgets.QPushButton("Connect")
         self.disconnect_btn = QtWidgets.QPushButton("Disconnect")
         self.refresh_btn = QtWidgets.QPushButton("Status")
@@ -126,9 +140,22 @@ class DevicesPanel(QtWidgets.QWidget):
             self.scene.setEnabled(False)
         for w in (self.galvo_port, self.camera_addr, self.geometry_file):
             w.setEnabled(not sim)
+        for w in (self.detector_addr, self.detector_browse):
+            w.setEnabled(True)
+
+    def _browse_recording(self) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(self, "A PTU recording to replay", "",
+                                                        "PTU recordings (*.ptu);;All files (*)")
+        if path:
+            self.detector_addr.setText(f"ptu:{path}")
 
     def _connect(self) -> None:
-        if self.sim_radio.isChecked():
+        detector = self.detector_addr.text().strip()
+        if detector:        # a confocal bench: the detector instead of the camera
+            sim = self.sim_radio.isChecked()
+            self.connect_confocal.emit(detector, sim, "" if sim else self.galvo_port.text().strip(),
+                                       "" if sim else self.geometry_file.text().strip())
+        elif self.sim_radio.isChecked():
             self.connect_sim.emit(self.scene.currentText(), self.seed.value(), self.realistic.isChecked())
         else:
             self.connect_real.emit(self.galvo_port.text(), self.camera_addr.text(), self.geometry_file.text().strip())
@@ -141,19 +168,23 @@ class DevicesPanel(QtWidgets.QWidget):
         self.refresh_btn.setEnabled(connected)
         for w in (self.sim_radio, self.real_radio):
             w.setEnabled(not connected)
-        for w in (self.scene, self.seed, self.realistic, self.galvo_port, self.camera_addr, self.geometry_file):
+        for w in (self.scene, self.seed, self.realistic, self.galvo_port, self.camera_addr, self.geometry_file,
+                  self.detector_addr, self.detector_browse):
             w.setEnabled(False)
         if connected:
+            self._sensor = info.sensor
+            size = (f"{info.n_channels} input channel{'s' if info.n_channels != 1 else ''}" if info.confocal
+                    else f"{info.n_pixels} px × {info.n_bins} bins")
             self._identity = {"galvo": f"{info.galvo_identity}\n{info.galvo_address}",
-                              "camera": f"{info.camera_identity}\n{info.camera_address}, "
-                                        f"{info.n_pixels} px × {info.n_bins} bins"}
+                              "camera": f"{info.camera_identity}\n{info.camera_address}, {size}"}
             self.notes.setText("\n".join(info.notes) + (f"\nsimulated scene: {info.scene}" if info.scene else ""))
             self.galvo_text.setText(f"galvo: {self._identity['galvo']}")
-            self.camera_text.setText(f"camera: {self._identity['camera']}")
+            self.camera_text.setText(f"{self._sensor}: {self._identity['camera']}")
             self.galvo_light.set_state("ok")
             self.camera_light.set_state("ok")
         else:
             self._identity = {"galvo": "", "camera": ""}
+            self._sensor = "camera"
             self.galvo_text.setText("galvo: not connected")
             self.camera_text.setText("camera: not connected")
             self.notes.setText("")
@@ -172,12 +203,13 @@ class DevicesPanel(QtWidgets.QWidget):
         self.galvo_light.set_state("ok" if st.galvo_ok else "fault")
         self.camera_light.set_state("ok" if st.camera_ok else "fault")
         self.galvo_text.setText(f"galvo: {self._identity['galvo']}\n{st.galvo_text}")
-        self.camera_text.setText(f"camera: {self._identity['camera']}\n{st.camera_text}")
+        self.camera_text.setText(f"{self._sensor}: {self._identity['camera']}\n{st.camera_text}")
 
     def set_scanning(self) -> None:
         """The devices are in use by a scan: their last status read is stale until it ends."""
         for name, label in (("galvo", self.galvo_text), ("camera", self.camera_text)):
-            label.setText(f"{name}: {self._identity[name]}\nin use by the scan")
+            shown = self._sensor if name == "camera" else name
+            label.setText(f"{shown}: {self._identity[name]}\nin use by the scan")
 
     def device_fault(self, device: DeviceRole, text: str, recovered: bool = False) -> None:
         """A fault (or, ``recovered``, its reconnect) of ``device`` seen during the scan; ``text`` is shown."""
@@ -185,8 +217,9 @@ class DevicesPanel(QtWidgets.QWidget):
         light = self.galvo_light if device == DeviceRole.GALVO else self.camera_light
         label = self.galvo_text if device == DeviceRole.GALVO else self.camera_text
         name = "galvo" if device == DeviceRole.GALVO else "camera"
+        shown = "galvo" if device == DeviceRole.GALVO else "detector" if device == DeviceRole.DETECTOR else "camera"
         light.set_state("warn" if recovered else "fault")
-        label.setText(f"{name}: {self._identity[name]}\n{'recovered: ' if recovered else 'fault: '}{text}")
+        label.setText(f"{shown}: {self._identity[name]}\n{'recovered: ' if recovered else 'fault: '}{text}")
 
 
 class ProtocolPanel(QtWidgets.QWidget):
@@ -245,6 +278,9 @@ class ProtocolPanel(QtWidgets.QWidget):
         self.dry_result.setText("")
         if protocol is None:
             return
+        if getattr(protocol, "is_confocal", False):
+            self._show_sections(confocal_sections(protocol))
+            return
         cam, cal = protocol.camera, protocol.calibration
         sections = [
             ("protocol", [("name", protocol.name), ("description", protocol.description),
@@ -263,6 +299,9 @@ class ProtocolPanel(QtWidgets.QWidget):
         spots = protocol.spots_m
         sections[0][1].append(("wall spots", f"x {spots[:, 0].min() * 1e3:.0f}…{spots[:, 0].max() * 1e3:.0f} mm, "
                                              f"y {spots[:, 1].min() * 1e3:.0f}…{spots[:, 1].max() * 1e3:.0f} mm"))
+        self._show_sections(sections)
+
+    def _show_sections(self, sections) -> None:
         for title, rows in sections:
             top = QtWidgets.QTreeWidgetItem([title, ""])
             for k, v in rows:
@@ -280,6 +319,25 @@ class ProtocolPanel(QtWidgets.QWidget):
             self.dry_result.setStyleSheet("color: #c62828;")
             more = f"\n(and {len(report.problems) - 5} more)" if len(report.problems) > 5 else ""
             self.dry_result.setText("dry run found problems:\n" + "\n".join(report.problems[:5]) + more)
+
+
+def confocal_sections(protocol) -> list[tuple[str, list[tuple[str, str]]]]:
+    """The settings a confocal protocol shows: its raster, its detector settings, its reference checks."""
+    tc, ref = protocol.tcspc, protocol.reference
+    return [
+        ("protocol", [("name", protocol.name), ("description", protocol.description),
+                      ("raster", f"{protocol.points} × {protocol.points} points over {protocol.side_m * 1e3:g} mm "
+                                 f"(pitch {protocol.pitch_m * 1e3:.3g} mm), centre "
+                                 f"({protocol.centre_m[0] * 1e3:g}, {protocol.centre_m[1] * 1e3:g}) mm"),
+                      ("positions", str(protocol.n_positions)), ("output", protocol.output),
+                      ("simulated scene", protocol.scene or "—")]),
+        ("detector", [("dwell", f"{tc.dwell_s * 1e3:g} ms per point"),
+                      ("bin width", f"{tc.bin_width_s * 1e12:g} ps"), ("bins kept", str(tc.n_bins)),
+                      ("gap after the direct reflection", f"{tc.direct_gap_s * 1e9:g} ns"),
+                      ("max count rate", f"{tc.max_count_rate_hz:.4g} counts/s"), ("channel", str(tc.channel))]),
+        ("reference", [("jitter tolerance", f"{ref.jitter_tolerance_s * 1e12:g} ps"),
+                       ("power tolerance", f"± {ref.power_tolerance:g}"), ("max retakes", str(ref.max_retakes))]),
+    ]
 
 
 class RunPanel(QtWidgets.QWidget):

@@ -11,6 +11,11 @@ thread therefore never waits on acquisition or reconstruction.
 * :class:`nlos_lab.reconstruct.live.LiveReconstruction` owns the reconstruction worker thread; its snapshots are
   re-emitted as :attr:`BenchSession.snapshot`.
 
+A confocal bench (the GD-2 and a time-resolved detector, :class:`nlos_lab.acquisition.confocal.ConfocalBench`)
+runs confocal protocols with :class:`nlos_lab.acquisition.confocal.ConfocalRunner` on the same scan thread; its
+live picture is :class:`nlos_lab.ui.confocal_live.RowReconstruction` (redone as rows complete), whose snapshots
+are :attr:`BenchSession.snapshot` too, and each histogram's rate meters are :attr:`BenchSession.rates`.
+
 What opens a bench (simulated rig, real devices) is handed in as :class:`BenchOpeners` by the composition root
 (``nlos_lab.app``): the window knows benches only through :class:`nlos_lab.acquisition.sequencer.Bench`.
 """
@@ -30,7 +35,7 @@ from PySide6.QtCore import QObject, Signal
 from nlos_lab.acquisition.events import DeviceRole, EventKind, ScanEvent
 from nlos_lab.acquisition.protocols import Protocol
 from nlos_lab.acquisition.sequencer import Bench, ScanOutcome, ScanRunner, dry_run
-from nlos_lab.errors import DeviceError, InvalidParameterError, ScanFileError, SequencerError
+from nlos_lab.errors import DeviceError, InvalidParameterError, NlosLabError, ScanFileError, SequencerError
 from nlos_lab.geometry import DEFAULT_SCENE, DEFAULT_SEED
 from nlos_lab.scenes import SCENES as _SCENE_FACTORIES
 
@@ -59,8 +64,9 @@ def _no_camera_route() -> str:
 class BenchOpeners:
     """How the window opens benches; the composition root (``nlos_lab.app``) builds it.
 
-    * ``open_bench(**keywords)``: a bench, devices not yet opened: ``sim=True, scene, seed, realistic_timing``
-      for the simulated rig, or ``galvo, camera, bench_file, geometry_scan`` for real devices;
+    * ``open_bench(spec)``: the bench a spec of :mod:`nlos_lab.acquisition.bench_spec` describes, devices not
+      yet opened: a ``SimRigSpec`` (the simulated rig), a ``RealBenchSpec`` (real devices: a camera, or with
+      ``tcspc`` a time-resolved detector), a ``SimConfocalSpec`` (the simulated GD-2 and a detector by address);
     * ``open_sim_bench_to_resume(scan_path)``: the simulated rig a partial scan file was started on;
     * ``camera_route()``: a note on how a real bench's camera is reached when not directly by its address
       (e.g. through the bridge of a simulated rig served on its own), or "".
@@ -78,12 +84,19 @@ class DeviceInfo:
     mode: str                  # "sim" | "real"
     galvo_address: str
     galvo_identity: str
-    camera_address: str
-    camera_identity: str
-    n_pixels: int
-    n_bins: int
+    camera_address: str        # a confocal bench: the detector's address
+    camera_identity: str       # a confocal bench: the detector's identity
+    n_pixels: int              # a confocal bench: 0
+    n_bins: int                # a confocal bench: 0
     scene: str = ""            # simulated rig only
     notes: tuple[str, ...] = ()
+    confocal: bool = False     # a time-resolved detector instead of the camera: runs confocal protocols
+    n_channels: int = 0        # a confocal bench: the detector's input channels
+
+    @property
+    def sensor(self) -> str:
+        """What looks at the wall: "detector" on a confocal bench, else "camera"."""
+        return "detector" if self.confocal else "camera"
 
 
 @dataclass(frozen=True)
@@ -123,7 +136,8 @@ class BenchSession(QObject):
     scan_started = Signal(object)        # ScanInfo (setup filled in)
     scan_event = Signal(object)          # ScanEvent
     scan_finished = Signal(object)       # ScanOutcome, or None when the run crashed (error emitted first)
-    snapshot = Signal(object)            # nlos_lab.reconstruct.live.LiveSnapshot
+    snapshot = Signal(object)            # nlos_lab.reconstruct.live.LiveSnapshot, or a confocal RowSnapshot
+    rates = Signal(object)               # TcspcRates read after each histogram of a confocal scan
     devices_back = Signal(object)        # tuple of DeviceRole: reconnect_devices found them all again
 
     def __init__(self, openers: BenchOpeners, parent=None):
@@ -147,6 +161,11 @@ class BenchSession(QObject):
     @property
     def is_connected(self) -> bool:
         return self.bench is not None
+
+    @property
+    def is_confocal(self) -> bool:
+        """The connected bench has a time-resolved detector (it runs confocal protocols)."""
+        return self.info is not None and self.info.confocal
 
     @property
     def device_busy(self) -> bool:
@@ -272,6 +291,51 @@ class BenchSession(QObject):
 
         return self._device_task("Connect failed", work)
 
+    def connect_confocal(self, detector: str, *, sim: bool = True, galvo_port: str = "", geometry_source: str = "",
+                         scene: str = "") -> bool:
+        """Open a confocal bench: the time-resolved detector at ``detector`` (``picoquant:SERIAL`` or
+        ``ptu:PATH``, a recording replayed through snAPI's file device) and, with ``sim``, the simulated GD-2 as
+        its scanner (``scene``: the scene the recording shows, recorded in the scan file); else the real GD-2 at
+        ``galvo_port`` and the bench geometry (the scanner, the time origin) from ``geometry_source`` (a bench
+        description ``.toml`` or an earlier scan file of this bench)."""
+        from nlos_lab.acquisition.bench_spec import RealBenchSpec, SimConfocalSpec, check_tcspc_address
+
+        detector, galvo_port, geometry_source = detector.strip(), galvo_port.strip(), geometry_source.strip()
+        try:
+            check_tcspc_address(detector, "the detector address")
+            missing = [n for n, v in (("the galvo port", galvo_port),
+                                      ("a bench geometry file (a bench description .toml or an earlier scan file of "
+                                       "this bench; the scanner's place and the time origin are not assumed for real "
+                                       "devices)", geometry_source)) if not v]
+            if not sim and missing:
+                raise InvalidParameterError(f"a real confocal bench needs {' and '.join(missing)}")
+        except InvalidParameterError as err:
+            self.error.emit(describe_error(err, "Connect failed"))
+            return False
+
+        def work():
+            if sim:
+                bench = self.openers.open_bench(SimConfocalSpec(detector, scene=scene))
+                galvo_address, notes = f"{bench.galvo.port} (simulated GD-2)", ()
+            else:
+                as_toml = geometry_source.lower().endswith(".toml")
+                bench = self.openers.open_bench(RealBenchSpec(
+                    galvo=galvo_port, tcspc=detector, bench_file=geometry_source if as_toml else None,
+                    geometry_scan=None if as_toml else geometry_source))
+                galvo_address, notes = galvo_port, (f"bench geometry from {geometry_source}",)
+            try:
+                bench.galvo.open()
+                bench.detector.open()
+                info = DeviceInfo("sim" if sim else "real", galvo_address, _identity_text(bench.galvo), detector,
+                                  _identity_text(bench.detector), 0, 0, scene=scene, notes=notes, confocal=True,
+                                  n_channels=bench.detector.n_channels)
+            except BaseException:
+                bench.close()
+                raise
+            self._set_bench(bench, info, 0)
+
+        return self._device_task("Connect failed", work)
+
     def _set_bench(self, bench: Bench, info: DeviceInfo, seed: int) -> None:
         self.bench, self.info, self.seed = bench, info, seed
         self.connected.emit(info)
@@ -310,10 +374,17 @@ class BenchSession(QObject):
         except DeviceError as err:
             galvo_ok, galvo_text = False, f"{type(err).__name__}: {err}"
         try:
-            c = bench.camera.status()
-            camera_ok = c.state != "error" and c.last_error == 0
-            camera_text = f"{c.state}, {c.temperature_c:.1f} °C" + (
-                f"; last error: {c.last_error_text}" if c.last_error else "; no errors")
+            if hasattr(bench, "detector"):          # a confocal bench: the time-resolved detector
+                d = bench.detector.status()
+                camera_ok = d.state not in ("closed", "disconnected") and not d.last_warnings
+                camera_text = f"{d.state}, {d.histograms_taken} histograms" + (
+                    f"; warnings: {', '.join(w.value for w in d.last_warnings)}" if d.last_warnings
+                    else "; no warnings")
+            else:
+                c = bench.camera.status()
+                camera_ok = c.state != "error" and c.last_error == 0
+                camera_text = f"{c.state}, {c.temperature_c:.1f} °C" + (
+                    f"; last error: {c.last_error_text}" if c.last_error else "; no errors")
         except DeviceError as err:
             camera_ok, camera_text = False, f"{type(err).__name__}: {err}"
         self.status_read.emit(DeviceStatus(galvo_ok, galvo_text, camera_ok, camera_text))
@@ -328,7 +399,10 @@ class BenchSession(QObject):
 
         def work():
             for role in roles:
-                (bench.galvo if role == DeviceRole.GALVO else bench.camera).reconnect()
+                if role == DeviceRole.GALVO:
+                    bench.galvo.reconnect()
+                else:
+                    (bench.detector if role == DeviceRole.DETECTOR else bench.camera).reconnect()
             self.devices_back.emit(roles)
 
         return self._device_task("Reconnect failed", work)
@@ -365,14 +439,28 @@ class BenchSession(QObject):
                 raise ScanFileError(f"the output folder {out_path.parent} does not exist")
             if not settle_s >= 0:
                 raise InvalidParameterError(f"settle time must be >= 0 s, got {settle_s!r}")
-            attrs = {"simulation_seed": self.seed} if self.info is not None and self.info.mode == "sim" else {}
-            runner = ScanRunner(protocol, self.bench, out_path, resume=resume, on_event=None,
-                                stop_when_paused=False, settle_s=settle_s, file_attrs=attrs)
+            if self.is_confocal:
+                from nlos_lab.acquisition.confocal import ConfocalRunner
+
+                runner = ConfocalRunner(protocol, self.bench, out_path, resume=resume, on_event=None,
+                                        stop_when_paused=False, settle_s=settle_s)
+            else:
+                attrs = {"simulation_seed": self.seed} if self.info is not None and self.info.mode == "sim" else {}
+                runner = ScanRunner(protocol, self.bench, out_path, resume=resume, on_event=None,
+                                    stop_when_paused=False, settle_s=settle_s, file_attrs=attrs)
         except BaseException as err:  # noqa: BLE001 - shown in the window
             self.error.emit(describe_error(err, title))
             return False
-        info = ScanInfo(runner, runner.protocol, out_path, calibration_spot=self.bench.calibration_spot)
+        info = ScanInfo(runner, runner.protocol, out_path,
+                        calibration_spot=getattr(self.bench, "calibration_spot", None))
         info.extra["resume"] = resume
+        if resume and self.is_confocal and live:
+            try:    # read before the runner opens the file to write: the live picture starts from its rows
+                from nlos_lab.io.scanfile import read_scan
+
+                info.extra["done"] = read_scan(out_path)
+            except NlosLabError:
+                pass                              # the runner refuses the file with its own words
         runner.on_event = lambda ev: self._on_scan_event(info, ev, live)
         self.scan = info
         self._scan_active = True
@@ -406,19 +494,47 @@ class BenchSession(QObject):
             if live:
                 self._start_live(info)
             self.scan_started.emit(info)
+        elif ev.kind == EventKind.FRAME_ACQUIRED and self.is_confocal:
+            self._read_rates()
         elif ev.kind == EventKind.ACCEPTED and self.live is not None:
             try:
-                self.live.submit(ev.position, info.runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
+                if self.is_confocal:
+                    self.live.add(ev.position, ev.image, ev.jitter_s, ev.power)
+                else:
+                    self.live.submit(ev.position, info.runner.corrected_frame(ev.image, ev.power), ev.jitter_s)
             except BaseException as err:  # noqa: BLE001 - the scan goes on without the live view
                 self.error.emit(describe_error(err, "Live reconstruction stopped",
                                                data_note="The scan goes on; its file is not affected."))
                 self.live = None
         self.scan_event.emit(ev)
 
+    def _read_rates(self) -> None:
+        """The detector's rate meters after a histogram (on the scan thread, between two dwells)."""
+        try:
+            self.rates.emit(self.bench.detector.count_rates())
+        except DeviceError:
+            pass        # the runner meets the same fault on its next histogram, and reports it
+
     def _start_live(self, info: ScanInfo) -> None:
         from nlos_lab.reconstruct.live import LiveReconstruction
 
         setup = info.setup
+        if self.is_confocal:
+            from nlos_lab.ui.confocal_live import RowReconstruction
+
+            def failed(err):
+                self.error.emit(describe_error(err, "Live reconstruction stopped",
+                                               data_note="The scan goes on; its file is not affected."))
+
+            self.live = RowReconstruction(setup, info.protocol.points, on_snapshot=self.snapshot.emit,
+                                          on_error=failed, thread_setup=background_priority)
+            done = info.extra.get("done")         # the points a resumed file held already
+            if done is not None:
+                for i in map(int, done.acquired.nonzero()[0]):
+                    self.live.images[i] = done.images[i]
+                    self.live.acquired[i] = True
+                    self.live.jitter_s[i], self.live.power[i] = done.jitter_s[i], done.power[i]
+            return
         try:
             self.live = LiveReconstruction(setup, usable_pixels=info.calibration_spot.pixel_mask(setup.n_pixels),
                                            params=self.live_params, on_snapshot=self.snapshot.emit,

@@ -30,6 +30,7 @@ class ConnectionRoom(QtCore.QObject):
         devices, session = win.devices, win.session
         devices.connect_sim.connect(self.connect_sim)
         devices.connect_real.connect(self.connect_real)
+        devices.connect_confocal.connect(self.connect_confocal)
         devices.disconnect_requested.connect(session.disconnect_bench)
         devices.refresh_requested.connect(session.refresh_status)
         q = QtCore.Qt.ConnectionType.QueuedConnection
@@ -136,11 +137,23 @@ class ConnectionRoom(QtCore.QObject):
         self.win.statusBar().showMessage(f"connecting to the galvo on {galvo} and the camera {camera}…")
         self.win.session.connect_real(galvo, camera, geometry)
 
+    @QtCore.Slot(str, bool, str, str)
+    def connect_confocal(self, detector: str, sim: bool = True, galvo: str = "", geometry: str = "") -> None:
+        """A confocal bench: the time-resolved detector at ``detector`` behind the simulated GD-2 (``sim``) or
+        the real one at ``galvo`` (with the bench geometry ``geometry``). The scene recorded for a simulated one
+        is the loaded protocol's [simulation] scene, if it names one."""
+        protocol = self.win.protocol
+        scene = protocol.scene if sim and protocol is not None and protocol.scene else ""
+        where = "the simulated GD-2" if sim else f"the galvo on {galvo}"
+        self.win.statusBar().showMessage(f"connecting to {where} and the detector {detector}…")
+        self.win.session.connect_confocal(detector, sim=sim, galvo_port=galvo, geometry_source=geometry, scene=scene)
+
     @QtCore.Slot(object)
     def _on_connected(self, info: DeviceInfo) -> None:
         win = self.win
         win.devices.set_connected(info)
-        win.log.add("connected", f"galvo {info.galvo_identity}; camera {info.camera_identity}")
+        win.show_centre(info.confocal)
+        win.log.add("connected", f"galvo {info.galvo_identity}; {info.sensor} {info.camera_identity}")
         for note in info.notes:
             win.log.add("note", note)
         win.statusBar().showMessage(f"connected ({'simulated rig' if info.mode == 'sim' else 'real devices'})")

@@ -1,7 +1,9 @@
 """The bench window's protocol: load and validate one (against the connected camera's limits), dry-run it.
 
 A protocol that names another scene than the connected simulated rig shows reconnects the rig on that scene,
-as ``nlos-lab scan --sim`` would image the protocol's scene.
+as ``nlos-lab scan --sim`` would image the protocol's scene. A confocal protocol needs a time-resolved detector:
+it loads once a confocal bench is connected (checked against that detector's limits), and is refused, with the
+command that runs it, while none is.
 """
 
 from __future__ import annotations
@@ -27,11 +29,15 @@ class ProtocolRoom(QtCore.QObject):
         win.protocol_panel.dry_run_requested.connect(self._dry_run)
         win.session.dry_run_done.connect(win.protocol_panel.show_dry_run, QtCore.Qt.ConnectionType.QueuedConnection)
 
-    def _camera_limits(self):
-        """The connected camera's limits table, which a protocol is checked against; the default (SC-1) table
-        while no camera is connected."""
+    def _limits(self) -> dict:
+        """The connected camera's (or detector's) limits table, which a protocol is checked against; the default
+        (SC-1) table while no camera is connected."""
         session = self.win.session
-        return session.bench.camera.limits if session.is_connected else None
+        if not session.is_connected:
+            return {}
+        if session.is_confocal:
+            return {"tcspc_limits": session.bench.detector.limits}
+        return {"camera_limits": session.bench.camera.limits}
 
     @QtCore.Slot(str)
     def load_protocol(self, path_or_name: str) -> bool:
@@ -40,12 +46,14 @@ class ProtocolRoom(QtCore.QObject):
         try:
             if not path_or_name:
                 raise NlosLabError("no protocol file given: pick a shipped protocol or open a .toml file")
-            protocol = load_protocol(path_or_name, camera_limits=self._camera_limits())
-            if isinstance(protocol, ConfocalProtocol):
+            protocol = load_protocol(path_or_name, **self._limits())
+            if isinstance(protocol, ConfocalProtocol) and not win.session.is_confocal:
                 raise NlosLabError(
-                    f"{protocol.name} is a confocal raster for a SPAD and a TCSPC unit; the window runs streak-camera "
-                    f"scans only. Run it from the command line: nlos-lab scan --protocol {path_or_name} --sim "
-                    "--tcspc ptu:RECORDING.ptu (or --tcspc picoquant:SERIAL on a real bench)")
+                    f"{protocol.name} is a confocal raster for a SPAD and a TCSPC unit, and no time-resolved detector "
+                    "is connected. Connect one (Devices → detector: ptu:RECORDING.ptu behind the simulated GD-2, or "
+                    "picoquant:SERIAL), then load it again; or run it from the command line: nlos-lab scan "
+                    f"--protocol {path_or_name} --sim --tcspc ptu:RECORDING.ptu (or --tcspc picoquant:SERIAL on a "
+                    "real bench)")
         except Exception as err:  # noqa: BLE001 - shown in the window
             self.protocol = None
             win.protocol_panel.show_protocol(None)
@@ -66,8 +74,8 @@ class ProtocolRoom(QtCore.QObject):
             win.banner.hide()
         win.update_controls()
         info = session.info
-        if (info is not None and info.mode == "sim" and protocol.scene and protocol.scene != info.scene
-                and not session.scan_running):
+        if (info is not None and info.mode == "sim" and not info.confocal and protocol.scene
+                and protocol.scene != info.scene and not session.scan_running):
             win.connection.reconnect_sim(protocol.scene, session.seed,
                                          f"the protocol {protocol.name} names the scene {protocol.scene}; the "
                                          f"simulated rig showed {info.scene}: reconnecting it on {protocol.scene}")

@@ -4,6 +4,9 @@ device, and show its progress and its live views.
 What to do is decided from each event's fields (kind, cause, device, position); its message is only shown. A
 run that a device ended where the runner cannot pause (inside a re-calibration) is held as paused: Resume
 reconnects the device and finishes the file as ``nlos-lab scan --resume`` does, Abort leaves it.
+
+A confocal scan (a time-resolved detector's bench) runs with the same controls and events; its live views are
+the histogram in the streak image's place and the reconstruction of its completed rows.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ class ScanRoom(QtCore.QObject):
         s.scan_event.connect(self._on_scan_event, q)
         s.scan_finished.connect(self._on_scan_finished, q)
         s.snapshot.connect(self._on_snapshot, q)
+        s.rates.connect(self._on_rates, q)
         s.devices_back.connect(self._on_devices_back, q)
 
     def _resume_hint(self, path) -> str:
@@ -66,7 +70,16 @@ class ScanRoom(QtCore.QObject):
             out = str(unique_path(win.output_dir / Path(protocol.output).name))
             win.run_panel.out_path.setText(out)
         info = win.session.info
-        if info is not None and info.mode == "sim" and protocol.scene and protocol.scene != info.scene:
+        confocal = getattr(protocol, "is_confocal", False)
+        if info is not None and confocal != info.confocal:
+            win.show_error(ErrorReport(
+                "Scan not started", f"{protocol.name} is a {'confocal raster' if confocal else 'streak scan'}; the "
+                f"connected bench has a {info.sensor}",
+                "Disconnect, then connect a time-resolved detector (Devices → detector) for a confocal protocol, or "
+                "the camera (detector field empty) for a streak protocol; then load the protocol again."))
+            return False
+        if (info is not None and info.mode == "sim" and not info.confocal and protocol.scene
+                and protocol.scene != info.scene):
             win.show_error(ErrorReport("Scan not started", f"the protocol names the scene {protocol.scene}, "
                                        f"the simulated rig shows {info.scene}",
                                        "Disconnect and connect the simulated rig again (it then takes the "
@@ -83,7 +96,7 @@ class ScanRoom(QtCore.QObject):
         win = self.win
         win.banner.hide()
         if not keep_views:          # a scan held after a device fault goes on in the views it drew
-            for view in (win.streak, win.calibration, win.recon, win.surface3d):
+            for view in (win.streak, win.histogram, win.calibration, win.recon, win.surface3d):
                 view.clear()
         self.fault_position, self.failed_device = -1, None
         win.streak.follow.setChecked(True)
@@ -115,7 +128,25 @@ class ScanRoom(QtCore.QObject):
                                        "acquired", "Open it (File → Open scan file) or reconstruct it."))
             return False
         info, bench = session.info, session.bench
-        if plan.simulated:
+        if plan.protocol.is_confocal:
+            if info is None or not info.confocal:
+                win.show_error(ErrorReport(title, f"{plan.path} is a confocal scan; the window is not connected to "
+                                           "a time-resolved detector",
+                                           "Connect the bench it was started on (Devices → detector), then resume; "
+                                           f"or run: nlos-lab scan --resume {plan.path}"
+                                           + (" --sim" if plan.simulated else "")))
+                return False
+            try:
+                check_same_bench(plan, bench)
+            except NlosLabError as err:
+                win.show_error(describe_error(err, title))
+                return False
+        elif info is not None and info.confocal:
+            win.show_error(ErrorReport(title, f"{plan.path} is a streak scan; the connected bench has a detector",
+                                       "Disconnect the confocal bench, then resume (the window connects the rig "
+                                       "the file was started on)."))
+            return False
+        elif plan.simulated:
             if info is not None and info.mode != "sim":
                 win.show_error(ErrorReport(title, f"{plan.path} was started on the {plan.describe()}; the window "
                                            "is connected to real devices",
@@ -156,7 +187,8 @@ class ScanRoom(QtCore.QObject):
             win.session.resume()
             return
         path, device, position = self.held_scan   # the run ended on the device: reconnect it, then resume the file
-        roles = [device] if device is not None else ["galvo", "camera"]
+        sensor = "detector" if win.session.is_confocal else "camera"
+        roles = [device] if device is not None else ["galvo", sensor]
         win.run_panel.set_state("pausing", can_start=False, detail=f"reconnecting the {device_name(device)}…")
         win.log.add("note", f"reconnecting the {device_name(device)} to resume {path.name}")
         if not win.session.reconnect_devices(roles):
@@ -210,9 +242,17 @@ class ScanRoom(QtCore.QObject):
         win = self.win
         self.scan_info = info
         setup = info.setup
-        win.streak.set_geometry(setup.time_start_s, setup.time_bin_s, info.protocol.n_positions,
-                                info.calibration_spot)
-        cal = info.protocol.calibration
+        if info.protocol.is_confocal:
+            from nlos_lab.acquisition.confocal import window_start_bin
+
+            win.histogram.set_geometry(setup.time_bin_s, window_start_bin(win.session.bench, info.protocol))
+            win.show_centre(True)
+            cal = info.protocol.reference
+        else:
+            win.streak.set_geometry(setup.time_start_s, setup.time_bin_s, info.protocol.n_positions,
+                                    info.calibration_spot)
+            win.show_centre(False)
+            cal = info.protocol.calibration
         win.calibration.set_tolerances(cal.jitter_tolerance_s, cal.power_tolerance)
         win.devices.set_scanning()
         win.run_panel.set_state("running", can_start=False, detail=f"{info.protocol.name} → {info.out_path.name}")
@@ -222,16 +262,22 @@ class ScanRoom(QtCore.QObject):
     def _on_scan_event(self, ev) -> None:
         win = self.win
         kind = ev.kind
+        confocal = self.scan_info is not None and self.scan_info.protocol.is_confocal
         if kind == EventKind.FRAME_ACQUIRED:
-            where = f"position {ev.position}" if ev.position >= 0 else "calibration"
-            win.streak.show_frame(ev.image, f"live: {where}, {ev.message}")
+            if confocal:
+                win.histogram.show_histogram(ev.image, f"live: point {ev.position}")
+            else:
+                where = f"position {ev.position}" if ev.position >= 0 else "calibration"
+                win.streak.show_frame(ev.image, f"live: {where}, {ev.message}")
             return
         if kind != EventKind.CALIBRATION:
             win.log.add(kind, ev.message, ev.position, ev.time)
         if kind == EventKind.ACCEPTED:
             self.done += 1
             win.calibration.add("accepted", ev.position, ev.jitter_s, ev.power)
-            if ev.image is not None:
+            if ev.image is not None and confocal:
+                win.histogram.show_kept(ev.position, ev.image)
+            elif ev.image is not None:
                 win.streak.add_accepted(ev.position, ev.image)
                 win.calibration.set_saturation(ev.position, float(saturated_share(ev.image)))
         elif kind == EventKind.REJECTED:
@@ -336,9 +382,19 @@ class ScanRoom(QtCore.QObject):
                                             left if left is not None and math.isfinite(left) else None)
 
     @QtCore.Slot(object)
+    def _on_rates(self, rates) -> None:
+        self.win.histogram.show_rates(rates.sync_rate_hz, rates.channel_rates_hz)
+
+    @QtCore.Slot(object)
     def _on_snapshot(self, snap) -> None:
-        self.win.recon.show_volume(snap.grid, snap.filtered, snap.confidence, snap.depth_map,
-                                   f"live: {snap.positions} positions backprojected "
-                                   f"({snap.update_s * 1e3:.0f} ms for the last)")
-        self.win.surface3d.show_points(column_points(snap.depth_map, snap.grid)[0],
-                                       f"live: surface points after {snap.positions} positions (coarse grid)")
+        rows = getattr(snap, "rows", None)      # a confocal scan's: the reconstruction of its completed rows
+        if rows is not None:
+            caption = (f"live: {snap.method} of {rows} of {snap.n_rows} rows ({snap.positions} points, "
+                       f"{snap.update_s:.2f} s)")
+            where = f"live: surface points after {rows} rows"
+        else:
+            caption = (f"live: {snap.positions} positions backprojected "
+                       f"({snap.update_s * 1e3:.0f} ms for the last)")
+            where = f"live: surface points after {snap.positions} positions (coarse grid)"
+        self.win.recon.show_volume(snap.grid, snap.filtered, snap.confidence, snap.depth_map, caption)
+        self.win.surface3d.show_points(column_points(snap.depth_map, snap.grid)[0], where)

@@ -21,7 +21,8 @@ from nlos_lab.geometry import DEFAULT_SCENE
 
 
 def bench_openers():
-    """How the window opens benches: the simulated rig or real devices (:func:`nlos_lab.app.bench.open_bench`),
+    """How the window opens benches: the simulated rig, real devices, or a confocal bench (the simulated or real
+    GD-2 and a time-resolved detector; all by :func:`nlos_lab.app.bench.open_bench` from a bench spec),
     the simulated rig a partial file was started on, and the note on a camera reached through the bridge of
     ``nlos-lab sim-devices``."""
     from nlos_lab.app.bench import open_bench
