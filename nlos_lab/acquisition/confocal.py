@@ -40,6 +40,7 @@ from nlos_lab.acquisition.devices import GalvoScanner, TcspcHistogram, TimeResol
 from nlos_lab.acquisition.events import DeviceRole, EventKind, PauseCause, RejectReason, now_iso
 from nlos_lab.acquisition.protocols import ConfocalProtocol
 from nlos_lab.acquisition.sequencer import (
+    ClosesItsDevices,
     RunControl,
     _DeviceFault,
     _PauseNeeded,
@@ -70,7 +71,7 @@ PEAK_HALF_WIDTH_FWHM = 2.0
 
 
 @dataclass
-class ConfocalBench:
+class ConfocalBench(ClosesItsDevices):
     """What a confocal scan runs on.
 
     scanner_m: (3,) m, where the beam leaves the galvo and the sensor looks from (one origin: confocal).
@@ -97,21 +98,8 @@ class ConfocalBench:
             raise InvalidParameterError(f"scanner_m must be a finite point in front of the wall (z > 0), got "
                                         f"{self.scanner_m.tolist()}")
 
-    def close(self) -> None:
-        for dev in (self.galvo, self.detector):
-            try:
-                dev.close()
-            except DeviceError:
-                pass
-        for hook in reversed(self.close_hooks):
-            hook()
-        self.close_hooks.clear()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+    def devices(self) -> tuple:
+        return self.galvo, self.detector
 
 
 @dataclass(frozen=True)

@@ -68,8 +68,33 @@ REFERENCE_FRAMES = 3
 MIN_SPOT_TO_CAMERA_LINE_M = 0.01
 
 
+class ClosesItsDevices:
+    """A bench's life cycle: closing it closes each device (a device that fails to close is already gone), then
+    runs its ``close_hooks`` (a list field of the bench) in reverse order: the simulators and transports behind
+    the devices."""
+
+    def devices(self) -> tuple:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        for dev in self.devices():
+            try:
+                dev.close()
+            except DeviceError:
+                pass
+        for hook in reversed(self.close_hooks):
+            hook()
+        self.close_hooks.clear()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 @dataclass
-class Bench:
+class Bench(ClosesItsDevices):
     """What a scan runs on.
 
     geometry: the visible geometry (origins, wall pixels, wall normal); its laser spots and time window
@@ -94,21 +119,8 @@ class Bench:
     simulated rig ``simulation_scene`` (the scene name or mesh path), ``simulation_seed`` and
     ``simulation_rig`` (JSON: pixels, time rows, noise model); empty for a real bench."""
 
-    def close(self) -> None:
-        for dev in (self.galvo, self.camera):
-            try:
-                dev.close()
-            except DeviceError:
-                pass
-        for hook in reversed(self.close_hooks):
-            hook()
-        self.close_hooks.clear()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+    def devices(self) -> tuple:
+        return self.galvo, self.camera
 
 
 @dataclass(frozen=True)
