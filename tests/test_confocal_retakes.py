@@ -77,6 +77,7 @@ def recorded(histogram: np.ndarray, written: np.ndarray) -> bool:
     return np.array_equal(histogram[:written.size], written) and not histogram[written.size:].any()
 
 
+@pytest.mark.slow
 def test_a_point_counting_too_fast_is_retaken_then_the_scan_pauses_naming_the_detector(tmp_path):
     counts = recording(tmp_path / "hot.ptu")
     protocol = parse_protocol(PROTOCOL)

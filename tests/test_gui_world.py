@@ -164,6 +164,7 @@ def test_a_final_reconstruction_can_be_cancelled_and_writes_nothing(qtbot, windo
     qtbot.waitUntil(window.post_panel.run_btn.isEnabled, timeout=WAIT_MS)
 
 
+@pytest.mark.slow
 def test_the_3d_view_falls_back_to_2d_without_an_opengl_context(qtbot, window, letters_recon):
     """Offscreen there is no OpenGL context: the 3D view says so and draws the points seen from the wall."""
     assert window.surface3d.mode == "2d" and "OpenGL" in window.surface3d.fallback_reason
@@ -176,6 +177,7 @@ def test_the_3d_view_falls_back_to_2d_without_an_opengl_context(qtbot, window, l
     assert "2D fallback" in window.surface3d.note.text() and "mm" in window.surface3d.depth_label.text()
 
 
+@pytest.mark.slow
 def test_export_writes_the_view_as_an_image_file(qtbot, window, letters_recon, tmp_path):
     from PySide6 import QtGui
 

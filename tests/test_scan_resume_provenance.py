@@ -112,6 +112,7 @@ def test_conflicting_resume_is_refused_in_one_line_and_leaves_the_file(partial, 
     assert _acquired(partial) == 2
 
 
+@pytest.mark.slow
 def test_a_bench_of_another_scene_or_seed_is_refused_by_the_runner(partial):
     """Scripts and the GUI resume through ScanRunner: it compares the bench with the file's record."""
     for scene, seed, why in (("patch", SEED, "started with scene 'letters-iti'; this bench has scene 'patch'"),
