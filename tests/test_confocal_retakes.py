@@ -50,9 +50,9 @@ max_retakes = {MAX_RETAKES}
 """
 
 
-def recording(path) -> np.ndarray:
+def recording(path, hot: int | None = HOT) -> np.ndarray:
     """(N·N, T) counts: each point's direct reflection (up to 1000 photons, 0.1 MHz over the dwell, falling as
-    cos θ / r² across the wall; the hot point 20 times more), at the delay 2·|scanner − point| / c of a sync
+    cos θ / r² across the wall; the point ``hot``, if any, 20 times more), at the delay 2·|scanner − point| / c of a sync
     delay of zero, as a bin-integrated Gaussian of FWHM_S; plus a few dark counts per point. Poisson-drawn,
     written as a GenericT3 image PTU."""
     spots = confocal_grid(N, SIDE_M)
@@ -63,7 +63,8 @@ def recording(path) -> np.ndarray:
     sigma = FWHM_S / (2 * np.sqrt(2 * np.log(2)))
     lambert = SCANNER_M[2] / r**3
     photons = 1000.0 * lambert / lambert.max()
-    photons[HOT] *= 20
+    if hot is not None:
+        photons[hot] *= 20
     expected = photons[:, None] * np.diff(ndtr((edges[None, :] - t0[:, None]) / sigma), axis=1) + 5.0 / n_bins
     counts = np.random.default_rng(5).poisson(expected)
     ptufile.imwrite(path, counts.reshape(N, N, n_bins).astype(np.uint16), 1 / SYNC_HZ, BIN_S, pixel_time=DWELL_S,
