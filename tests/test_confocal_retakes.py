@@ -52,8 +52,8 @@ max_retakes = {MAX_RETAKES}
 
 def recording(path, hot: int | None = HOT) -> np.ndarray:
     """(N·N, T) counts: each point's direct reflection (up to 1000 photons, 0.1 MHz over the dwell, falling as
-    cos θ / r² across the wall; the point ``hot``, if any, 20 times more), at the delay 2·|scanner − point| / c of a sync
-    delay of zero, as a bin-integrated Gaussian of FWHM_S; plus a few dark counts per point. Poisson-drawn,
+    cos θ / r² across the wall; the point ``hot``, if any, 20 times more), at the delay 2·|scanner − point| / c
+    of a sync delay of zero, as a bin-integrated Gaussian of FWHM_S; plus a few dark counts per point. Poisson-drawn,
     written as a GenericT3 image PTU."""
     spots = confocal_grid(N, SIDE_M)
     r = np.linalg.norm(spots - SCANNER_M, axis=1)
