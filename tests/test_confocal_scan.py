@@ -108,7 +108,11 @@ def test_a_killed_scan_resumes_to_the_same_counts(rig, uninterrupted, tmp_path):
     done = np.flatnonzero(partial.acquired)
     assert 300 <= len(done) < 32 * 32 and np.array_equal(done, np.arange(len(done)))
     assert np.array_equal(partial.images[done], ref.images[done])
-    assert not partial.images[done[-1] + 1:].any()
+    # the kill may land after a point's histogram is written and before its acquired flag is: that one row may
+    # hold data, is not acquired, and the resume measures it again; no row after it holds anything
+    rest = partial.images[done[-1] + 1:].reshape(len(partial.images) - done[-1] - 1, -1)
+    written = np.flatnonzero(rest.any(axis=1))
+    assert written.size == 0 or np.array_equal(written, [0]), f"rows past the last acquired point: {written}"
 
     res = subprocess.run(scan_command("--resume", str(out), "--sim"), capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
