@@ -45,9 +45,6 @@ from nlos_lab.acquisition.sequencer import (
     _DeviceFault,
     _PauseNeeded,
     _Reject,
-    check_same_bench,
-    check_same_protocol,
-    read_resume_info,
 )
 from nlos_lab.errors import (
     CountRateTooHighError,
@@ -193,19 +190,9 @@ class ConfocalRunner(RunControl):
 
     def __init__(self, protocol: ConfocalProtocol | None, bench: ConfocalBench, out_path, *, resume: bool = False,
                  on_event=None, stop_when_paused: bool = True, settle_s: float = 0.0, file_attrs: dict | None = None):
-        super().__init__(out_path, resume=resume, on_event=on_event, stop_when_paused=stop_when_paused,
-                         file_attrs=file_attrs)
-        self.bench = bench
-        self.settle_s = float(settle_s)
-        if resume:
-            info = read_resume_info(self.out_path)
-            if protocol is not None:
-                check_same_protocol(protocol, info)
-            check_same_bench(info, bench)
-            self.resume_info = info
-            protocol = info.protocol
-        if protocol is None:
-            raise SequencerError("a protocol is needed to start a scan")
+        super().__init__(out_path, bench, resume=resume, on_event=on_event, stop_when_paused=stop_when_paused,
+                         settle_s=settle_s, file_attrs=file_attrs)
+        protocol = self._protocol_to_run(protocol)
         if not protocol.is_confocal:
             raise SequencerError(f"protocol {protocol.name!r} is a streak scan; a confocal bench runs a protocol "
                                  "with [scan] pattern = 'confocal'")

@@ -353,10 +353,12 @@ class RunControl:
     ``n_positions`` and ``name``, ``self.bench.galvo`` is the galvo a reconnect re-arms.
     """
 
-    def __init__(self, out_path, *, resume: bool, on_event: Callable[[ScanEvent], None] | None,
-                 stop_when_paused: bool, file_attrs: dict | None):
+    def __init__(self, out_path, bench, *, resume: bool, on_event: Callable[[ScanEvent], None] | None,
+                 stop_when_paused: bool, settle_s: float, file_attrs: dict | None):
         self.file_attrs = dict(file_attrs or {})
         self.out_path = Path(out_path)
+        self.bench = bench
+        self.settle_s = float(settle_s)
         self.resume_mode = resume
         self.on_event = on_event
         self.stop_when_paused = stop_when_paused
@@ -370,6 +372,20 @@ class RunControl:
         self._pause_why: tuple[PauseCause, DeviceRole | None, RejectReason | None] = (PauseCause.OPERATOR, None, None)
         self._writer: ScanWriter | None = None
         self._written = 0
+
+    def _protocol_to_run(self, protocol):
+        """The protocol this run follows: ``protocol``, or on resume the file's own, after checking ``protocol``
+        (when given) and the bench against what the file records."""
+        if self.resume_mode:
+            info = read_resume_info(self.out_path)
+            if protocol is not None:
+                check_same_protocol(protocol, info)
+            check_same_bench(info, self.bench)
+            self.resume_info = info
+            protocol = info.protocol
+        if protocol is None:
+            raise SequencerError("a protocol is needed to start a scan")
+        return protocol
 
     @property
     def file_broken(self) -> bool:
@@ -511,19 +527,9 @@ class ScanRunner(RunControl):
     def __init__(self, protocol: Protocol | None, bench: Bench, out_path, *, resume: bool = False,
                  on_event: Callable[[ScanEvent], None] | None = None, stop_when_paused: bool = True,
                  settle_s: float = 0.0, file_attrs: dict | None = None):
-        super().__init__(out_path, resume=resume, on_event=on_event, stop_when_paused=stop_when_paused,
-                         file_attrs=file_attrs)
-        self.bench = bench
-        self.settle_s = float(settle_s)
-        if resume:
-            info = read_resume_info(self.out_path)
-            if protocol is not None:
-                check_same_protocol(protocol, info)
-            check_same_bench(info, bench)
-            self.resume_info = info
-            protocol = info.protocol
-        if protocol is None:
-            raise SequencerError("a protocol is needed to start a scan")
+        super().__init__(out_path, bench, resume=resume, on_event=on_event, stop_when_paused=stop_when_paused,
+                         settle_s=settle_s, file_attrs=file_attrs)
+        protocol = self._protocol_to_run(protocol)
         if protocol.is_confocal:
             raise SequencerError(f"protocol {protocol.name!r} is a confocal raster; it runs on a bench with a "
                                  "time-resolved detector (ConfocalRunner), not on a streak camera")
