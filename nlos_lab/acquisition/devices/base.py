@@ -11,7 +11,8 @@ import abc
 import threading
 from dataclasses import dataclass
 
-from nlos_lab.errors import DeviceRefusedError, DeviceStateError
+from nlos_lab.acquisition.limits import DeviceLimits
+from nlos_lab.errors import DeviceRefusedError, DeviceStateError, InvalidParameterError
 
 
 @dataclass(frozen=True)
@@ -89,3 +90,23 @@ class Device(abc.ABC):
     @abc.abstractmethod
     def _do_close(self) -> None:
         """Disconnect (called once per successful open)."""
+
+
+class ModelLimits:
+    """For a device whose settings are checked against its model's table (:mod:`nlos_lab.acquisition.limits`),
+    kept as ``self._limits``: the table, and the drivers' way to replace it once the unit says what it has."""
+
+    limits_owner = "device"
+    """How a refused table names the device (``"camera limits must be ..."``)."""
+
+    @property
+    def limits(self) -> DeviceLimits:
+        """The limits every setting is checked against: this model's table."""
+        return self._limits
+
+    def _set_limits(self, limits: DeviceLimits) -> None:
+        """For drivers: check settings against ``limits`` from now on (e.g. narrowed to what the unit reports)."""
+        if not isinstance(limits, DeviceLimits):
+            raise InvalidParameterError(f"{self.limits_owner} limits must be a DeviceLimits, got "
+                                        f"{type(limits).__name__}")
+        self._limits = limits

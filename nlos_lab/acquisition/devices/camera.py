@@ -12,14 +12,13 @@ from enum import IntEnum
 
 import numpy as np
 
-from nlos_lab.acquisition.devices.base import Device, Identity
+from nlos_lab.acquisition.devices.base import Device, Identity, ModelLimits
 from nlos_lab.acquisition.limits import DEFAULT_CAMERA_LIMITS, DeviceLimits, check_float, check_integer, check_setting
 from nlos_lab.errors import (
     CameraBusyError,
     DeviceDisconnectedError,
     DeviceProtocolError,
     DeviceRefusedError,
-    InvalidParameterError,
 )
 
 CAMERA_TIME_RANGES_S = DEFAULT_CAMERA_LIMITS["time_range_s"].choices
@@ -94,7 +93,7 @@ class CameraStatus:
     temperature_c: float
 
 
-class StreakCamera(Device):
+class StreakCamera(ModelLimits, Device):
     """A streak camera: settings with units, ``acquire(n) -> list[Frame]``, ``abort()``, time axis.
 
     Public methods validate and keep state, then call the hooks; invalid values raise
@@ -105,6 +104,7 @@ class StreakCamera(Device):
     """
 
     kind = "streak camera"
+    limits_owner = "camera"
 
     def __init__(self, limits: DeviceLimits = DEFAULT_CAMERA_LIMITS) -> None:
         super().__init__()
@@ -142,17 +142,6 @@ class StreakCamera(Device):
     @property
     def settings(self) -> CameraSettings:
         return self._settings
-
-    @property
-    def limits(self) -> DeviceLimits:
-        """The limits every setting is checked against: this camera model's table."""
-        return self._limits
-
-    def _set_limits(self, limits: DeviceLimits) -> None:
-        """For drivers: check settings against ``limits`` from now on (e.g. the lists the unit reports)."""
-        if not isinstance(limits, DeviceLimits):
-            raise InvalidParameterError(f"camera limits must be a DeviceLimits, got {type(limits).__name__}")
-        self._limits = limits
 
     @property
     def n_pixels(self) -> int:

@@ -39,7 +39,7 @@ from enum import Enum
 
 import numpy as np
 
-from nlos_lab.acquisition.devices.base import Device, Identity
+from nlos_lab.acquisition.devices.base import Device, Identity, ModelLimits
 from nlos_lab.acquisition.limits import MULTIHARP_150_LIMITS, DeviceLimits, check_float, check_integer
 from nlos_lab.errors import (
     CountRateTooHighError,
@@ -141,7 +141,7 @@ class TcspcStatus:
     last_warnings: tuple[TcspcWarning, ...]
 
 
-class TimeResolvedDetector(Device):
+class TimeResolvedDetector(ModelLimits, Device):
     """A TCSPC unit: settings with units, ``arm()``, ``histogram(dwell_s)``, count rates, status.
 
     Public methods validate and keep state, then call the hooks; an invalid value raises
@@ -150,6 +150,7 @@ class TimeResolvedDetector(Device):
     """
 
     kind = "time-resolved detector"
+    limits_owner = "detector"
 
     def __init__(self, limits: DeviceLimits = MULTIHARP_150_LIMITS) -> None:
         super().__init__()
@@ -191,17 +192,6 @@ class TimeResolvedDetector(Device):
         if self._measuring:
             return "measuring"
         return "armed" if self._armed else "idle"
-
-    @property
-    def limits(self) -> DeviceLimits:
-        """The limits every setting is checked against: this unit model's table."""
-        return self._limits
-
-    def _set_limits(self, limits: DeviceLimits) -> None:
-        """For drivers: check settings against ``limits`` from now on (e.g. narrowed to what the unit reports)."""
-        if not isinstance(limits, DeviceLimits):
-            raise InvalidParameterError(f"detector limits must be a DeviceLimits, got {type(limits).__name__}")
-        self._limits = limits
 
     @property
     def settings(self) -> TcspcSettings:
