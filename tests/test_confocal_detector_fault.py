@@ -12,7 +12,7 @@ import signal
 
 import numpy as np
 import pytest
-from test_confocal_retakes import BIN_S, DWELL_S, FWHM_S, SCANNER_M, SIDE_M, N, recording
+from test_confocal_retakes import FWHM_S, SCANNER_M, N, confocal_protocol, recording
 
 from nlos_lab.acquisition.confocal import ConfocalRunner, window_start_bin
 from nlos_lab.acquisition.events import DeviceRole, EventKind, ScanState
@@ -25,20 +25,7 @@ pytestmark = [pytest.mark.skipif(importlib.util.find_spec("snAPI") is None, reas
 
 KILL_AT = 5
 
-PROTOCOL = f"""
-name = "worker-dies"
-[scan]
-pattern = "confocal"
-points = {N}
-side_m = {SIDE_M}
-[tcspc]
-dwell_s = {DWELL_S}
-bin_width_s = {BIN_S}
-bins = 256
-max_count_rate_hz = 1e9
-[reference]
-max_retakes = 3
-"""
+PROTOCOL = confocal_protocol("worker-dies", max_count_rate_hz=1e9, max_retakes=3)
 
 
 def test_a_detector_worker_that_dies_mid_scan_is_reconnected_and_the_scan_completes_unshifted(tmp_path):

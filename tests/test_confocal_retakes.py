@@ -34,8 +34,12 @@ MAX_RATE_HZ = 2e5
 HOT = 6                         # the point that counts too fast
 MAX_RETAKES = 2
 
-PROTOCOL = f"""
-name = "hot-point"
+
+
+def confocal_protocol(name: str, *, max_count_rate_hz: float, max_retakes: int) -> str:
+    """The N × N raster of the recording below, at its dwell and bin width."""
+    return f"""
+name = "{name}"
 [scan]
 pattern = "confocal"
 points = {N}
@@ -44,10 +48,13 @@ side_m = {SIDE_M}
 dwell_s = {DWELL_S}
 bin_width_s = {BIN_S}
 bins = 256
-max_count_rate_hz = {MAX_RATE_HZ}
+max_count_rate_hz = {max_count_rate_hz}
 [reference]
-max_retakes = {MAX_RETAKES}
+max_retakes = {max_retakes}
 """
+
+
+PROTOCOL = confocal_protocol("hot-point", max_count_rate_hz=MAX_RATE_HZ, max_retakes=MAX_RETAKES)
 
 
 def recording(path, hot: int | None = HOT) -> np.ndarray:
