@@ -8,16 +8,13 @@ over 0.4 m, seen from a scanner 0.5 m in front of the wall, 10 ms per point. Eac
 """
 
 import importlib.util
-import os
-import signal
 import subprocess
 import sys
-import time
 
-import h5py
 import numpy as np
 import pytest
 from nlos_lab.sim_devices.confocal_photons import write_confocal_photons
+from scan_kill import kill_when_acquired
 from scipy.spatial import cKDTree
 
 from nlos_lab.acquisition.protocols import load_protocol
@@ -83,26 +80,7 @@ def test_a_killed_scan_resumes_to_the_same_counts(rig, uninterrupted, tmp_path):
     with (tmp_path / "stderr.txt").open("w") as err_file:
         proc = subprocess.Popen(scan_command("--protocol", PROTOCOL, "--sim", "--tcspc", f"ptu:{rig.path}", "--out",
                                              str(out)), stdout=subprocess.DEVNULL, stderr=err_file)
-    seen = []
-    deadline = time.monotonic() + 300
-    try:
-        while time.monotonic() < deadline:
-            if out.exists():
-                try:
-                    with h5py.File(out, "r", swmr=True) as h5:
-                        seen.append(int(h5["streak/acquired"][()].sum()))
-                except (OSError, KeyError):
-                    pass                    # the writer is creating the file
-            if seen and seen[-1] >= 300:
-                break
-            assert proc.poll() is None, (tmp_path / "stderr.txt").read_text()
-            time.sleep(0.02)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    kill_when_acquired(proc, out, 300, timeout_s=300, stderr_path=tmp_path / "stderr.txt")
     ref = read_scan(uninterrupted)
     partial = read_scan(out)
     done = np.flatnonzero(partial.acquired)

@@ -1,16 +1,13 @@
 """A scan process killed with SIGKILL leaves a valid file that --resume completes, identical to an
 uninterrupted scan with the same seed; a SWMR reader follows the positions as they are written."""
 
-import os
-import signal
 import subprocess
 import sys
-import time
 
-import h5py
 import numpy as np
 import pytest
 from protocol_texts import protocol_text
+from scan_kill import kill_when_acquired
 
 from nlos_lab.io.scanfile import read_scan
 
@@ -38,26 +35,7 @@ def test_killed_scan_keeps_its_positions_and_resume_completes_it(tmp_path, unint
         proc = subprocess.Popen([sys.executable, "-m", "nlos_lab", "scan", "--protocol",
                                  str(tmp_path / "p.toml"), "--sim", "--seed", "7", "--out", str(out),
                                  "--realistic-timing"], stdout=subprocess.DEVNULL, stderr=err_file)
-    seen = []                                   # what a SWMR reader sees while the scan runs
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline:
-            if out.exists():
-                try:
-                    with h5py.File(out, "r", swmr=True) as h5:
-                        seen.append(int(h5["streak/acquired"][()].sum()))
-                except OSError:
-                    pass                        # the writer is creating the file
-            if seen and seen[-1] >= 4:
-                break
-            assert proc.poll() is None, (tmp_path / "stderr.txt").read_text()
-            time.sleep(0.02)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    seen = kill_when_acquired(proc, out, 4, timeout_s=120, stderr_path=tmp_path / "stderr.txt")
     assert len(set(seen)) >= 3 and seen == sorted(seen)           # positions appeared one by one
 
     partial = read_scan(out)                                         # a valid, readable file
