@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from nlos_lab.sim_devices.confocal_photons import write_confocal_photons
 from scan_kill import kill_when_acquired
-from scipy.spatial import cKDTree
 
 from nlos_lab.acquisition.protocols import load_protocol
 from nlos_lab.geometry import C_M_PER_S
 from nlos_lab.io.scanfile import read_scan
+from nlos_lab.reconstruct.accuracy import on_footprint
 from nlos_lab.reconstruct.job import ReconJob, run_job
 from nlos_lab.scenes import LETTERS_DEPTH_M
 
@@ -66,8 +66,7 @@ def test_the_letters_come_back_at_their_depths(rig, uninterrupted, tmp_path):
     step = float(rec.grid.voxel_size[2])
     scene = rig.scene
     for k, depth in enumerate(LETTERS_DEPTH_M):
-        dist, _ = cKDTree(scene.points[scene.part == k][:, :2]).query(rec.points[:, :2])
-        on = rec.points[dist <= 0.005]
+        on = rec.points[on_footprint(rec.points, scene.points[scene.part == k], radius_m=0.005)]
         assert len(on) >= 5, f"letter {k}: {len(on)} points on its footprint"
         assert abs(np.median(on[:, 2]) - depth) <= step, f"letter {k} at {np.median(on[:, 2]):.4f} m, not {depth} m"
 

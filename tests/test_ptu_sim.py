@@ -9,10 +9,10 @@ import numpy as np
 import ptufile
 import pytest
 from nlos_lab.sim_devices.confocal_photons import MAX_RATE_FRACTION, write_confocal_photons
-from scipy.spatial import cKDTree
 
 from nlos_lab.app.cli import main
 from nlos_lab.io.ptu import read_ptu_scan, time_origins_s
+from nlos_lab.reconstruct.accuracy import on_footprint
 from nlos_lab.reconstruct.recfile import read_reconstruction
 from nlos_lab.scenes import LETTERS_DEPTH_M
 
@@ -82,8 +82,7 @@ def test_convert_then_reconstruct_recovers_the_letters(rig, tmp_path):
     step = float(rec.grid.voxel_size[2])
     scene = rig.scene
     for k, depth in enumerate(LETTERS_DEPTH_M):
-        dist, _ = cKDTree(scene.points[scene.part == k][:, :2]).query(rec.points[:, :2])
-        on = rec.points[dist <= 0.005]
+        on = rec.points[on_footprint(rec.points, scene.points[scene.part == k], radius_m=0.005)]
         assert len(on) >= 5, f"letter {k}: {len(on)} points"
         assert abs(np.median(on[:, 2]) - depth) <= step, f"letter {k} at {np.median(on[:, 2]):.4f} m"
 
